@@ -1,0 +1,235 @@
+"""CAAT configuration fields, shared by every CAAT backbone config as a dataclass mixin.
+
+A backbone config is declared as ``class CAATACTConfig(CAATConfig, ACTConfig)``: the CAAT fields come
+first in the MRO so that :meth:`CAATConfig.image_features` (cameras only) overrides the stock property
+that would treat tactile images as cameras.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_caat.core.constants import (
+    FUSION_MODES,
+    REFERENCE_MODES,
+    SCALING_MODES,
+    TACTILE_ENCODERS,
+    TACTILE_NORMALIZATIONS,
+)
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"`{name}` must be one of {list(choices)}, got {value!r}.")
+
+
+@dataclass
+class CAATConfig:
+    """Contact-Aware Attention scaling and Tactile masking (CAAT) settings.
+
+    Tactile sensors are image streams (``observation.images.<name>``). They are split from the cameras
+    and kept in ``tactile_features``; ``input_features`` keeps only what the stock backbone consumes.
+    """
+
+    # --- Tactile inputs ---
+    # Use tactile sensing. False gives exactly the stock backbone on the cameras (tactile keys are dropped).
+    use_tactile: bool = True
+    # Visual keys that are tactile sensors. None: every visual key whose name contains "tactile". [] : none.
+    tactile_keys: list[str] | None = None
+    # Tactile features split out of `input_features` (filled from the dataset/env; saved with the checkpoint).
+    tactile_features: dict[str, PolicyFeature] = field(default_factory=dict)
+    # (height, width) every tactile frame (and its reference) is resized to before encoding. Paper: 256x256.
+    tactile_image_size: tuple[int, int] = (64, 64)
+    # Tactile pixel normalisation: "symmetric" maps [0, 1] to [-1, 1]; "none" keeps [0, 1]. Never dataset std.
+    tactile_normalization: str = "symmetric"
+
+    # --- Tactile encoder (one encoder shared by all sensors) ---
+    # "patch": trainable patch encoder from scratch. "timm": pretrained ViT (timm name and/or checkpoint).
+    tactile_encoder: str = "patch"
+    # timm model name for `tactile_encoder="timm"`, e.g. "vit_small_patch16_224".
+    tactile_encoder_name: str | None = None
+    # Weights for the timm encoder: a local file/folder or a Hub repo id. None: random init (tests only).
+    tactile_encoder_path: str | None = None
+    # Freeze the tactile encoder. None: frozen for "timm" (as in the paper), trainable for "patch".
+    freeze_tactile_encoder: bool | None = None
+    # Patch size of the patch encoder (token grid = image size / patch size).
+    tactile_patch_size: int = 8
+    # Feature width of the patch encoder.
+    tactile_encoder_dim: int = 128
+    # Average-pool the encoder's token grid to this (rows, cols). Paper: 32x32 -> 16x16. None: keep.
+    tactile_token_grid: tuple[int, int] | None = None
+
+    # --- No-contact reference T_ref ---
+    # "first_frame": first frame of the same episode; "key": a recorded key; "image": blank image files.
+    reference_mode: str = "first_frame"
+    # For reference_mode="key": one recorded key per tactile key (same order).
+    reference_keys: list[str] | None = None
+    # For reference_mode="image": one image file per tactile key (same order); stored in the checkpoint.
+    reference_images: list[str] | None = None
+
+    # --- Dynamic Tactile Masking ---
+    # Zero (and drop as attention keys) tactile tokens whose cosine similarity to the reference is >= rho.
+    tactile_masking: bool = True
+    # rho: similarity at or above which a tactile token counts as unchanged background.
+    mask_threshold: float = 0.8
+
+    # --- Contact detector ---
+    # Per-frame contact label key (per sensor or per frame); never a model input, never normalised.
+    contact_label_key: str = "observation.contact"
+    # z = p > contact_threshold.
+    contact_threshold: float = 0.5
+    # Weight of the contact BCE loss in the total loss.
+    contact_loss_weight: float = 1.0
+    # Width of the detector's first conv layer.
+    contact_detector_channels: int = 16
+    # Load detector weights from this file (safetensors from `save_contact_detector`). None: train jointly.
+    contact_detector_path: str | None = None
+    # Freeze the detector (the paper uses a frozen, pretrained one).
+    freeze_contact_detector: bool = False
+    # In training, switch gammas with the ground-truth label instead of the detector's z (when present).
+    use_ground_truth_contact: bool = False
+
+    # --- Fusion ---
+    # "caat": per-modality readout + contact-aware scaling; "concat": plain joint attention; "gate": scalar gate.
+    fusion: str = "caat"
+    # CAAT gamma schedule: "numerical" (gamma_* below), "binary" ((1,0) -> (0,1)), "learnable" (sigmoid(g_z)).
+    scaling: str = "numerical"
+    # (gamma_v, gamma_tau) before contact (z=0).
+    gamma_no_contact: tuple[float, float] = (0.7, 0.3)
+    # (gamma_v, gamma_tau) during contact (z=1).
+    gamma_contact: tuple[float, float] = (0.3, 0.7)
+
+    def validate_caat(self) -> None:
+        """Check the CAAT fields on their own (called from the backbone config's ``__post_init__``)."""
+        _check_choice("fusion", self.fusion, FUSION_MODES)
+        _check_choice("scaling", self.scaling, SCALING_MODES)
+        _check_choice("reference_mode", self.reference_mode, REFERENCE_MODES)
+        _check_choice("tactile_encoder", self.tactile_encoder, TACTILE_ENCODERS)
+        _check_choice("tactile_normalization", self.tactile_normalization, TACTILE_NORMALIZATIONS)
+        if not 0.0 <= self.contact_threshold <= 1.0:
+            raise ValueError(f"`contact_threshold` must be in [0, 1], got {self.contact_threshold}.")
+        if not -1.0 <= self.mask_threshold <= 1.0:
+            raise ValueError(
+                f"`mask_threshold` (cosine similarity) must be in [-1, 1], got {self.mask_threshold}."
+            )
+        for name in ("gamma_no_contact", "gamma_contact"):
+            value = tuple(getattr(self, name))
+            if len(value) != 2 or any(g < 0 for g in value):
+                raise ValueError(
+                    f"`{name}` must be two non-negative numbers (gamma_v, gamma_tau), got {value}."
+                )
+        if self.scaling == "learnable":
+            for name in ("gamma_no_contact", "gamma_contact"):
+                if not 0.0 < getattr(self, name)[0] < 1.0:
+                    raise ValueError(
+                        f"learnable scaling initialises sigmoid(g_z) from `{name}`[0]: it must be in (0, 1)."
+                    )
+        if len(self.tactile_image_size) != 2 or min(self.tactile_image_size) <= 0:
+            raise ValueError(
+                f"`tactile_image_size` must be (height, width) > 0, got {self.tactile_image_size}."
+            )
+        if self.tactile_encoder == "patch" and any(
+            s % self.tactile_patch_size for s in self.tactile_image_size
+        ):
+            raise ValueError(
+                f"`tactile_image_size` {tuple(self.tactile_image_size)} must be divisible by "
+                f"`tactile_patch_size` {self.tactile_patch_size}."
+            )
+        if self.tactile_encoder == "timm" and not (self.tactile_encoder_name or self.tactile_encoder_path):
+            raise ValueError(
+                "`tactile_encoder='timm'` needs `tactile_encoder_name` and/or `tactile_encoder_path`."
+            )
+        if self.reference_mode == "key" and not self.reference_keys:
+            raise ValueError(
+                "`reference_mode='key'` needs `reference_keys` (one recorded key per tactile key)."
+            )
+        if self.reference_mode == "image" and not self.reference_images:
+            raise ValueError(
+                "`reference_mode='image'` needs `reference_images` (one image file per tactile key)."
+            )
+
+    # ----------------------------------------------------------------------------------------------
+    # Feature split: cameras stay in `input_features`, tactile sensors move to `tactile_features`.
+    # ----------------------------------------------------------------------------------------------
+    @property
+    def has_tactile(self) -> bool:
+        """True when CAAT's tactile path is active."""
+        return self.use_tactile and bool(self.tactile_features)
+
+    @property
+    def image_features(self) -> dict[str, PolicyFeature]:
+        """Camera features only: the stock backbone never sees a tactile image."""
+        if not self.input_features:
+            return {}
+        return {k: ft for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL}
+
+    @property
+    def tactile_sensor_keys(self) -> list[str]:
+        """Tactile keys in the order the model stacks them."""
+        return list(self.tactile_features) if self.use_tactile else []
+
+    def set_dataset_feature_metadata(self, dataset_features: dict[str, dict]) -> None:
+        """LeRobot's ``make_policy`` hook, called once input features are known."""
+        self.split_tactile_features()
+
+    def split_tactile_features(self) -> None:
+        """Move tactile (and reference / contact-label) keys out of ``input_features``. Idempotent."""
+        if not self.input_features:
+            return
+        features = dict(self.input_features)
+        features.pop(self.contact_label_key, None)
+        for key in self.reference_keys or []:
+            features.pop(key, None)
+        visual = [k for k, ft in features.items() if ft.type is FeatureType.VISUAL]
+        if self.tactile_keys is None:
+            tactile = [k for k in visual if "tactile" in k]
+        else:
+            missing = [k for k in self.tactile_keys if k not in features and k not in self.tactile_features]
+            if missing:
+                raise KeyError(
+                    f"`tactile_keys` names {missing}, which are not visual features of the dataset/env. "
+                    f"Visual features: {visual + list(self.tactile_features)}."
+                )
+            tactile = [k for k in self.tactile_keys if k in features]
+        for key in tactile:
+            if features[key].type is not FeatureType.VISUAL:
+                raise ValueError(f"tactile key {key!r} must be an image feature, got {features[key].type}.")
+            self.tactile_features[key] = features.pop(key)
+        self.input_features = features
+        if self.use_tactile and self.tactile_keys is None and not self.tactile_features:
+            raise ValueError(
+                f"No tactile key found: no visual feature name contains 'tactile' (visual features: {visual}). "
+                "Name the sensors with `--policy.tactile_keys='[observation.images.<name>, ...]'`, or train "
+                "without touch with `--policy.use_tactile=false`."
+            )
+        self._validate_tactile_features()
+
+    def _validate_tactile_features(self) -> None:
+        if not self.has_tactile:
+            return
+        shapes = {k: tuple(ft.shape) for k, ft in self.tactile_features.items()}
+        bad = {k: s for k, s in shapes.items() if len(s) != 3}
+        if bad:
+            raise ValueError(f"tactile features must be (C, H, W) images, got {bad}.")
+        channels = {s[0] for s in shapes.values()}
+        if len(channels) != 1:
+            raise ValueError(
+                f"all tactile sensors share one encoder and must have the same channel count; got {shapes}."
+            )
+        n = len(self.tactile_features)
+        for name in ("reference_keys", "reference_images"):
+            value = getattr(self, name)
+            needed = (name == "reference_keys" and self.reference_mode == "key") or (
+                name == "reference_images" and self.reference_mode == "image"
+            )
+            if needed and len(value) != n:
+                raise ValueError(
+                    f"`{name}` must list one entry per tactile key {list(self.tactile_features)}, got {value}."
+                )
+
+    @property
+    def tactile_channels(self) -> int:
+        """Channel count shared by all tactile sensors."""
+        return next(iter(self.tactile_features.values())).shape[0]

@@ -1,0 +1,78 @@
+"""Contact detector (paper Sec. 3.3): a small CNN-MLP classifier on D_t = |T_t - T_ref|."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+
+class ContactDetector(nn.Module):
+    """Per-sensor contact logit from the absolute difference to the no-contact reference.
+
+    Average *and* max pooling: a contact patch may cover a few pixels, which an average alone dilutes.
+    """
+
+    def __init__(self, in_channels: int, channels: int = 16, hidden: int = 64):
+        super().__init__()
+        self.features = nn.Sequential(
+            nn.Conv2d(in_channels, channels, 5, stride=2, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(channels, 2 * channels, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(2 * channels, 2 * channels, 3, stride=2, padding=1),
+            nn.ReLU(),
+        )
+        self.head = nn.Sequential(nn.Linear(4 * channels, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, tactile: Tensor, reference: Tensor) -> Tensor:
+        """(..., C, H, W) current and reference frames -> (...) contact logits."""
+        lead = tactile.shape[:-3]
+        diff = (tactile - reference).abs().reshape(-1, *tactile.shape[-3:])
+        feats = self.features(diff)
+        pooled = torch.cat([feats.mean(dim=(-2, -1)), feats.amax(dim=(-2, -1))], dim=-1)
+        return self.head(pooled).reshape(lead)
+
+
+def contact_loss_and_accuracy(
+    logits: Tensor, labels: Tensor, contact: Tensor, threshold: float
+) -> tuple[Tensor, Tensor]:
+    """BCE of the contact logits against the labels, and the accuracy of the binary contact state.
+
+    Args:
+        logits: (B, S) per-sensor logits.
+        labels: (B, S) per-sensor labels, or (B,)/(B, 1) per-frame labels (contact on any sensor).
+        contact: (B,) or (B, S) binary state that the policy used, compared against the labels.
+    """
+    labels = labels.float()
+    if labels.ndim == 2 and labels.shape[1] == logits.shape[1] and logits.shape[1] > 1:
+        loss = F.binary_cross_entropy_with_logits(logits, labels)
+        predicted = torch.sigmoid(logits) > threshold
+        accuracy = (predicted == (labels > 0.5)).float().mean()
+        return loss, accuracy
+    frame_labels = labels.reshape(labels.shape[0], -1).amax(dim=1)
+    # logit of max_s p_s: the frame is in contact when any sensor is.
+    frame_logits = logits.amax(dim=1)
+    loss = F.binary_cross_entropy_with_logits(frame_logits, frame_labels)
+    accuracy = (contact.reshape(contact.shape[0], -1).any(dim=1) == (frame_labels > 0.5)).float().mean()
+    return loss, accuracy
+
+
+def save_contact_detector(detector: ContactDetector, path: str | Path) -> None:
+    """Save detector weights so another policy can load them frozen (``contact_detector_path``)."""
+    save_file({k: v.detach().cpu().contiguous() for k, v in detector.state_dict().items()}, str(path))
+
+
+def load_contact_detector(detector: ContactDetector, path: str | Path) -> None:
+    """Load detector weights saved by :func:`save_contact_detector` (strict: shapes must match)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"`contact_detector_path` {str(path)!r} is not a file.")
+    state = load_file(str(path))
+    try:
+        detector.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise ValueError(f"contact detector weights at {str(path)!r} do not match this detector: {e}") from e

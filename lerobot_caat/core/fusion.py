@@ -1,0 +1,144 @@
+"""Visuo-tactile fusion: contact-aware scaling, the learnable gate baseline and the partitioned readout.
+
+The readout (paper Eq. 8-11) lets the action queries attend to each modality group with its own softmax
+and sums the per-group readouts with weights gamma: ``gamma_v(z) r_v + gamma_tau(z) r_tau + r_prop``.
+Because each readout is ``softmax_g(QK_g^T) V_g``, the whole sum is a single attention with block-wise
+softmax weights scaled by gamma; it is computed that way (one score matmul, one value matmul), so its
+cost matches plain attention. The projections are those of an existing ``nn.MultiheadAttention``, so
+checkpoints keep the backbone's parameter names.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+class ContactScaling(nn.Module):
+    """gamma_v(z), gamma_tau(z) for the CAAT readout.
+
+    - numerical: fixed (gamma_v, gamma_tau) per contact state (paper: 0.7/0.3 -> 0.3/0.7).
+    - binary: (1, 0) before contact, (0, 1) during contact.
+    - learnable: gamma_v = sigmoid(g_z), gamma_tau = 1 - gamma_v, g_z initialised from the numerical values.
+    """
+
+    def __init__(self, mode: str, gamma_no_contact: tuple[float, float], gamma_contact: tuple[float, float]):
+        super().__init__()
+        self.mode = mode
+        if mode == "learnable":
+            self.gate_logits = nn.Parameter(
+                torch.tensor([_logit(gamma_no_contact[0]), _logit(gamma_contact[0])])
+            )
+        else:
+            table = [(1.0, 0.0), (0.0, 1.0)] if mode == "binary" else [gamma_no_contact, gamma_contact]
+            self.register_buffer("table", torch.tensor(table, dtype=torch.float32), persistent=False)
+
+    def forward(self, contact: Tensor) -> tuple[Tensor, Tensor]:
+        """(B,) bool contact state -> gamma_v (B,), gamma_tau (B,)."""
+        index = contact.long()
+        if self.mode == "learnable":
+            gamma_v = torch.sigmoid(self.gate_logits)[index]
+            return gamma_v, 1.0 - gamma_v
+        gammas = self.table[index]
+        return gammas[:, 0], gammas[:, 1]
+
+
+class ModalityGate(nn.Module):
+    """Learnable-gating baseline: alpha = sigmoid(a) scales camera tokens, 1 - alpha tactile tokens."""
+
+    def __init__(self):
+        super().__init__()
+        self.gate_logit = nn.Parameter(torch.zeros(1))
+
+    def forward(self) -> tuple[Tensor, Tensor]:
+        alpha = torch.sigmoid(self.gate_logit)
+        return alpha, 1.0 - alpha
+
+
+@dataclass
+class ModalityLayout:
+    """Where each modality group sits in a key sequence: contiguous [start, stop) ranges.
+
+    ``groups`` lists (group id, start, stop) with group ids from :mod:`.constants`.
+    """
+
+    groups: list[tuple[int, int, int]]
+
+    @property
+    def length(self) -> int:
+        return max(stop for _, _, stop in self.groups)
+
+    def group_slice(self, group: int) -> slice:
+        """Key range of ``group``."""
+        for g, start, stop in self.groups:
+            if g == group:
+                return slice(start, stop)
+        raise KeyError(f"modality group {group} is not in this layout {self.groups}.")
+
+
+def group_scales(layout: ModalityLayout, gamma_v: Tensor, gamma_tau: Tensor) -> list[Tensor]:
+    """Per-group scale (B,) in layout order: proprio 1, camera gamma_v, tactile gamma_tau."""
+    ones = torch.ones_like(gamma_v)
+    by_group = {GROUP_PROPRIO: ones, GROUP_CAMERA: gamma_v, GROUP_TACTILE: gamma_tau}
+    return [by_group[g] for g, _, _ in layout.groups]
+
+
+def partitioned_attention(
+    attn: nn.MultiheadAttention,
+    query: Tensor,
+    key: Tensor,
+    value: Tensor,
+    layout: ModalityLayout,
+    scales: list[Tensor],
+    key_padding_mask: Tensor | None = None,
+    need_weights: bool = False,
+) -> tuple[Tensor, Tensor | None]:
+    """Modality-partitioned multi-head attention with ``attn``'s projections.
+
+    Args:
+        attn: the backbone's attention module (its in/out projections, heads and dropout are used).
+        query: (Lq, B, D); key, value: (Lk, B, D) (sequence first, as ``nn.MultiheadAttention``).
+        layout: contiguous key ranges per modality group.
+        scales: per-group (B,) weights, in ``layout.groups`` order.
+        key_padding_mask: (B, Lk) True where a key must be ignored (masked tactile tokens).
+    Returns:
+        output (Lq, B, D) and, if ``need_weights``, head-averaged weights (B, Lq, Lk) (each group's block
+        is its softmax times its scale; a group with every key masked has all-zero weights).
+    """
+    lq, bsz, dim = query.shape
+    heads = attn.num_heads
+    head_dim = dim // heads
+    w_q, w_k, w_v = attn.in_proj_weight.chunk(3)
+    b_q, b_k, b_v = attn.in_proj_bias.chunk(3) if attn.in_proj_bias is not None else (None, None, None)
+    q = F.linear(query, w_q, b_q).reshape(lq, bsz * heads, head_dim).transpose(0, 1)
+    k = F.linear(key, w_k, b_k).reshape(-1, bsz * heads, head_dim).transpose(0, 1)
+    v = F.linear(value, w_v, b_v).reshape(-1, bsz * heads, head_dim).transpose(0, 1)
+    scores = torch.bmm(q * (head_dim**-0.5), k.transpose(1, 2)).reshape(bsz, heads, lq, -1)
+    blocks = []
+    for (_, start, stop), scale in zip(layout.groups, scales, strict=True):
+        block_scores = scores[..., start:stop]
+        scale = scale.to(scores.dtype)
+        if key_padding_mask is not None:
+            ignored = key_padding_mask[:, start:stop]
+            # A fully masked group contributes exactly 0 (and no NaN from a softmax over nothing).
+            scale = scale * (~ignored).any(dim=-1).to(scores.dtype)
+            block_scores = block_scores.masked_fill(
+                ignored[:, None, None, :] & (~ignored).any(-1)[:, None, None, None], float("-inf")
+            )
+        blocks.append(torch.softmax(block_scores, dim=-1) * scale[:, None, None, None])
+    weights = torch.cat(blocks, dim=-1)
+    dropped = F.dropout(weights, p=attn.dropout, training=attn.training)
+    out = torch.bmm(dropped.reshape(bsz * heads, lq, -1), v)
+    out = out.transpose(0, 1).reshape(lq, bsz, dim)
+    out = F.linear(out, attn.out_proj.weight, attn.out_proj.bias)
+    return out, (weights.mean(dim=1) if need_weights else None)

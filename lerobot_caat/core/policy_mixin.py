@@ -1,0 +1,183 @@
+"""Policy-level CAAT plumbing shared by the three backbones' ``*Policy`` classes.
+
+A CAAT policy is ``class CAATACTPolicy(CAATPolicyMixin, ACTPolicy)``. The mixin gathers the tactile
+inputs of a batch, resolves their references (see :mod:`.reference`), computes the contact loss and
+metrics, reports which weights a checkpoint lacked, and records attention for visualisation on demand.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+from safetensors.torch import load_model as load_model_as_safetensor
+from torch import Tensor
+
+from lerobot_caat.core.constants import reference_key
+from lerobot_caat.core.contact_detector import contact_loss_and_accuracy
+from lerobot_caat.core.reference import EpisodeReference, EpisodeReferenceCache
+from lerobot_caat.core.tactile_images import check_tactile_frame, tactile_transform
+from lerobot_caat.core.tactile_tokenizer import TactileTokens
+
+logger = logging.getLogger(__name__)
+
+# Every CAAT module hangs under an attribute named `caat` (e.g. `model.caat.encoder`).
+CAAT_MODULE_NAME = "caat"
+
+
+@dataclass
+class TactileInputs:
+    """Tactile frames of one batch, ready for :meth:`CAATModule.tokenize`."""
+
+    # (B, S, C, H, W) processed current frames (or (B, T, S, C, H, W) with observation history).
+    tactile: Tensor
+    # Same shape as `tactile`: processed no-contact references.
+    reference: Tensor
+    # Cached reference encoder features for this episode (inference with a frozen encoder), else None.
+    reference_features: Tensor | None
+    # Contact labels from `contact_label_key`, if the batch has them.
+    labels: Tensor | None
+    # True when the reference is the episode capture of inference (its features can be cached).
+    from_episode: bool = False
+
+
+class CAATPolicyMixin:
+    """Mixed in front of a LeRobot policy class whose model owns a ``caat`` :class:`CAATModule`."""
+
+    def _init_caat_state(self) -> None:
+        self._episode_reference = EpisodeReference()
+        self._reference_cache: EpisodeReferenceCache | None = None
+        self.record_attention = False
+        self.last_attention: dict | None = None
+
+    def reset_tactile_reference(self) -> None:
+        """Forget the episode's reference: the next observation becomes T_ref (first_frame mode)."""
+        if hasattr(self, "_episode_reference"):
+            self._episode_reference.reset()
+
+    # ------------------------------------------------------------------------------------------
+    # Inputs
+    # ------------------------------------------------------------------------------------------
+    def gather_tactile(self, batch: dict[str, Tensor]) -> TactileInputs:
+        """Stack the batch's tactile frames and resolve their no-contact references."""
+        config = self.config
+        keys = config.tactile_sensor_keys
+        missing = [k for k in keys if k not in batch]
+        if missing:
+            present = sorted(k for k in batch if k.startswith("observation."))
+            raise KeyError(
+                f"tactile keys {missing} are missing from the batch. This checkpoint was trained with "
+                f"{len(keys)} tactile sensors {keys}; the batch has {present}. Rename with --rename_map or "
+                "check the sensor count."
+            )
+        for key in keys:
+            check_tactile_frame(key, batch[key], config.tactile_channels)
+        tactile = torch.stack([batch[k] for k in keys], dim=-4)
+        reference_features, from_episode = None, False
+        if all(reference_key(k) in batch for k in keys):
+            reference = torch.stack([batch[reference_key(k)] for k in keys], dim=-4)
+        elif config.reference_mode != "first_frame":
+            raise KeyError(
+                f"reference_mode={config.reference_mode!r} but the batch has no {[reference_key(k) for k in keys]}: "
+                "the `caat_tactile_processor` step attaches them; run the policy's preprocessor."
+            )
+        elif "episode_index" in batch:
+            reference = self._dataset_reference(batch["episode_index"], tactile)
+        else:
+            reference = self._episode_reference.get(tactile)
+            reference_features, from_episode = self._episode_reference.features, True
+        labels = batch.get(config.contact_label_key)
+        return TactileInputs(tactile, reference, reference_features, labels, from_episode)
+
+    def _dataset_reference(self, episode_index: Tensor, tactile: Tensor) -> Tensor:
+        if self._reference_cache is None:
+            meta = getattr(self.config, "_runtime_dataset_meta", None)
+            if meta is None:
+                raise RuntimeError(
+                    "reference_mode='first_frame' on a dataset batch needs the training dataset to read each "
+                    "episode's first frame, but `config._runtime_dataset_meta` is unset (LeRobot's make_policy "
+                    "sets it). Set it, or record a reference key and use reference_mode='key'."
+                )
+            self._reference_cache = EpisodeReferenceCache(
+                meta, self.config.tactile_sensor_keys, tactile_transform(self.config)
+            )
+        reference = self._reference_cache(episode_index, tactile.device).to(tactile.dtype)
+        # With an observation history (B, T, S, C, H, W) the one reference serves every step.
+        while reference.ndim < tactile.ndim:
+            reference = reference.unsqueeze(1)
+        return reference.expand_as(tactile)
+
+    def remember_reference_features(self, inputs: TactileInputs, tokens: TactileTokens) -> None:
+        """At inference with a frozen encoder, keep the episode's reference features (encode T_ref once)."""
+        if inputs.from_episode and self.model.caat.encoder.frozen:
+            self._episode_reference.features = tokens.reference_features
+
+    # ------------------------------------------------------------------------------------------
+    # Loss and logging
+    # ------------------------------------------------------------------------------------------
+    def contact_loss(self, tokens: TactileTokens, labels: Tensor | None) -> tuple[Tensor | None, dict]:
+        """BCE contact loss (when labels are present) and metrics for the training log."""
+        metrics = {
+            "contact_rate": tokens.contact.float().mean().item(),
+            "tactile_keep_ratio": tokens.keep.float().mean().item(),
+        }
+        if labels is None:
+            return None, metrics
+        loss, accuracy = contact_loss_and_accuracy(
+            tokens.contact_logits,
+            labels.to(tokens.contact_logits.device),
+            tokens.contact,
+            self.config.contact_threshold,
+        )
+        metrics["contact_loss"] = loss.item()
+        metrics["contact_accuracy"] = accuracy.item()
+        return loss, metrics
+
+    # ------------------------------------------------------------------------------------------
+    # Visualisation
+    # ------------------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def capture_attention(self) -> Iterator[dict]:
+        """Record readout attention weights, masks and contact state of the forward passes inside.
+
+        Yields a dict filled by the model (``weights`` per decoder layer as (B, Lq, Lk), ``layout``,
+        ``keep``, ``contact``, ``gammas``). Off by default, so training pays nothing for it.
+        """
+        record: dict = {}
+        self.record_attention, self.last_attention = True, record
+        try:
+            yield record
+        finally:
+            self.record_attention = False
+
+    # ------------------------------------------------------------------------------------------
+    # Loading
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        from lerobot.utils.device_utils import resolve_safetensors_device
+
+        missing, unexpected = load_model_as_safetensor(
+            model, model_file, strict=False, device=resolve_safetensors_device(map_location)
+        )
+        is_caat = [k for k in missing if f".{CAAT_MODULE_NAME}." in f".{k}"]
+        other = [k for k in missing if k not in is_caat]
+        if other or unexpected:
+            raise ValueError(
+                f"checkpoint {model_file} does not fit this {cls.name} policy: missing {other[:10]} "
+                f"({len(other)} total), unexpected {unexpected[:10]} ({len(unexpected)} total)."
+            )
+        model.newly_initialized_keys = sorted(is_caat)
+        if is_caat:
+            modules = sorted({k.split(".")[k.split(".").index(CAAT_MODULE_NAME) + 1] for k in is_caat})
+            logger.warning(
+                "Checkpoint %s has no CAAT weights (a stock checkpoint?): all backbone weights loaded; "
+                "newly initialised CAAT modules (%d tensors): %s.",
+                model_file,
+                len(is_caat),
+                ", ".join(f"{CAAT_MODULE_NAME}.{m}" for m in modules),
+            )
+        return model

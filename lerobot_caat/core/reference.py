@@ -1,0 +1,95 @@
+"""Where the no-contact reference T_ref comes from.
+
+- ``first_frame`` in training: batches are shuffled, so each sample's reference is the first frame of its
+  own episode, read once per episode from the training dataset (:class:`EpisodeReferenceCache`).
+- ``first_frame`` at inference: the first observation after ``policy.reset()`` (:class:`EpisodeReference`);
+  ``lerobot-eval`` only calls ``policy.reset()`` between episodes, so the policy, not a processor step,
+  owns this state.
+- ``key`` / ``image``: attached by the ``caat_tactile_processor`` step under ``<key>.reference``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from torch import Tensor
+
+logger = logging.getLogger(__name__)
+
+
+def load_reference_image(path: str | Path) -> Tensor:
+    """An image file as a (C, H, W) uint8 tensor (RGB, or 1 channel for grayscale files)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"reference image {str(path)!r} does not exist.")
+    with Image.open(path) as img:
+        array = np.asarray(img.convert("L") if img.mode in ("L", "I", "I;16", "F") else img.convert("RGB"))
+    if array.ndim == 2:
+        array = array[..., None]
+    return torch.from_numpy(array.copy()).permute(2, 0, 1).contiguous()
+
+
+class EpisodeReferenceCache:
+    """First frame of each training episode, per tactile key, loaded lazily and kept as uint8.
+
+    Dataset images decode to ``uint8 / 255`` exactly, so storing uint8 loses nothing and keeps a
+    150-episode, two-sensor, 256x256 cache under 60 MB.
+    """
+
+    def __init__(self, dataset_meta, tactile_keys: list[str], prepare: Callable[[Tensor], Tensor]):
+        self.meta = dataset_meta
+        self.tactile_keys = list(tactile_keys)
+        self.prepare = prepare
+        self._frames: dict[int, Tensor] = {}
+        self._dataset = None
+
+    def _first_frame(self, episode: int) -> Tensor:
+        if self._dataset is None:
+            from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+            self._dataset = LeRobotDataset(self.meta.repo_id, root=self.meta.root)
+        start = int(self.meta.episodes["dataset_from_index"][episode])
+        item = self._dataset[start]
+        if int(item["episode_index"]) != episode:
+            raise RuntimeError(
+                f"dataset frame {start} belongs to episode {int(item['episode_index'])}, not {episode}."
+            )
+        frames = []
+        for key in self.tactile_keys:
+            if key not in item:
+                raise KeyError(f"tactile key {key!r} missing from the dataset; it has {sorted(item)}.")
+            frames.append((item[key] * 255.0).round().clamp(0, 255).to(torch.uint8))
+        return torch.stack(frames)
+
+    def __call__(self, episode_index: Tensor, device: torch.device) -> Tensor:
+        """(B,) episode indices -> (B, S, C, H, W) processed references."""
+        episodes = episode_index.reshape(-1).tolist()
+        for ep in set(episodes):
+            if ep not in self._frames:
+                self._frames[ep] = self._first_frame(int(ep))
+        stacked = torch.stack([self._frames[ep] for ep in episodes]).to(device)
+        return self.prepare(stacked)
+
+
+class EpisodeReference:
+    """Inference-time reference: captured from the first observation after ``reset()``."""
+
+    def __init__(self):
+        self.frames: Tensor | None = None
+        self.features: Tensor | None = None
+
+    def reset(self) -> None:
+        self.frames = None
+        self.features = None
+
+    def get(self, tactile: Tensor) -> Tensor:
+        """Capture ``tactile`` (B, S, C, H, W) on the first call of an episode, then return the capture."""
+        if self.frames is None or self.frames.shape[0] != tactile.shape[0]:
+            self.frames = tactile.detach().clone()
+            self.features = None
+        return self.frames

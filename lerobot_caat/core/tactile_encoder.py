@@ -1,0 +1,188 @@
+"""Tactile encoders E_tau: image (N, C, H, W) -> token grid (N, D, gh, gw).
+
+Two kinds, selected by ``tactile_encoder``:
+- ``patch``: a small trainable patch encoder, trained from scratch with the policy (the default).
+- ``timm``: a pretrained ViT given by a timm model name and/or weights (local file, local folder or Hub repo
+  id), frozen by default as in the paper. Public tactile ViTs (TVL, T3) are plain timm ViTs.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+logger = logging.getLogger(__name__)
+
+_WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin", "open_clip_pytorch_model.bin")
+
+
+class PatchTactileEncoder(nn.Module):
+    """Non-overlapping patch embedding followed by a per-token MLP (trainable from scratch)."""
+
+    def __init__(self, in_channels: int, dim: int, patch_size: int):
+        super().__init__()
+        self.out_dim = dim
+        self.patch_embed = nn.Conv2d(in_channels, dim, kernel_size=patch_size, stride=patch_size)
+        self.norm = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        grid = self.patch_embed(x)  # (N, D, gh, gw)
+        tokens = grid.flatten(2).transpose(1, 2)
+        tokens = tokens + self.mlp(self.norm(tokens))
+        return tokens.transpose(1, 2).reshape_as(grid)
+
+
+class TimmViTTactileEncoder(nn.Module):
+    """A timm ViT's patch tokens (prefix/class tokens dropped) as a spatial grid."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        image_size: tuple[int, int],
+        model_name: str | None = None,
+        weights: str | None = None,
+    ):
+        super().__init__()
+        import timm
+
+        model_name = model_name or _architecture_from_folder(weights)
+        if model_name is None:
+            raise ValueError(
+                "`tactile_encoder_name` is needed: the weights at "
+                f"{weights!r} carry no timm config.json with an 'architecture'."
+            )
+        try:
+            self.vit = timm.create_model(
+                model_name, pretrained=False, num_classes=0, img_size=tuple(image_size), in_chans=in_channels
+            )
+        except RuntimeError as e:
+            raise ValueError(f"unknown timm model `tactile_encoder_name`={model_name!r}: {e}") from e
+        if weights is not None:
+            state = _load_weights(weights)
+            missing, unexpected = self.vit.load_state_dict(_strip_prefixes(state), strict=False)
+            missing = [k for k in missing if not k.startswith("head")]
+            if missing:
+                raise ValueError(
+                    f"tactile encoder weights {weights!r} lack {len(missing)} keys, e.g. {missing[:5]}."
+                )
+            if unexpected:
+                logger.info(
+                    "tactile encoder: ignored %d unexpected keys (e.g. %s)", len(unexpected), unexpected[:3]
+                )
+        self.out_dim = self.vit.num_features
+        self.grid = self.vit.patch_embed.grid_size
+
+    def forward(self, x: Tensor) -> Tensor:
+        tokens = self.vit.forward_features(x)[:, self.vit.num_prefix_tokens :]
+        gh, gw = self.grid
+        return tokens.transpose(1, 2).reshape(x.shape[0], self.out_dim, gh, gw)
+
+
+def _architecture_from_folder(weights: str | None) -> str | None:
+    if weights is None:
+        return None
+    config = Path(weights) / "config.json"
+    if config.is_file():
+        return json.loads(config.read_text()).get("architecture")
+    if not Path(weights).exists() and "/" in weights:
+        from huggingface_hub import hf_hub_download
+
+        try:
+            return json.loads(Path(hf_hub_download(weights, "config.json")).read_text()).get("architecture")
+        except Exception:  # noqa: BLE001 - a repo without a timm config is fine if a name was given
+            return None
+    return None
+
+
+def _load_weights(weights: str) -> dict[str, Tensor]:
+    """Weights from a file, a folder holding a known weight file, or a Hub repo id."""
+    path = Path(weights)
+    if path.is_dir():
+        found = [path / f for f in _WEIGHT_FILES if (path / f).is_file()]
+        if not found:
+            raise FileNotFoundError(
+                f"no weight file {list(_WEIGHT_FILES)} in tactile encoder folder {weights!r}."
+            )
+        path = found[0]
+    elif not path.exists():
+        if "/" not in weights:
+            raise FileNotFoundError(
+                f"`tactile_encoder_path` {weights!r} is neither a local path nor a Hub repo id."
+            )
+        from huggingface_hub import hf_hub_download
+
+        path = Path(hf_hub_download(weights, _WEIGHT_FILES[0]))
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    state = torch.load(str(path), map_location="cpu", weights_only=True)
+    for key in ("state_dict", "model"):
+        if isinstance(state, dict) and key in state and isinstance(state[key], dict):
+            state = state[key]
+    return state
+
+
+def _strip_prefixes(state: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Accept checkpoints saved from a wrapper (``vit.``, ``encoder.``, ``module.``)."""
+    for prefix in ("module.", "vit.", "encoder.", "visual.trunk."):
+        if state and all(k.startswith(prefix) for k in state):
+            state = {k[len(prefix) :]: v for k, v in state.items()}
+    return state
+
+
+class TactileEncoder(nn.Module):
+    """The configured encoder plus optional average pooling of its token grid."""
+
+    def __init__(self, config, in_channels: int):
+        super().__init__()
+        if config.tactile_encoder == "patch":
+            self.backbone = PatchTactileEncoder(
+                in_channels, config.tactile_encoder_dim, config.tactile_patch_size
+            )
+            native = tuple(s // config.tactile_patch_size for s in config.tactile_image_size)
+        else:
+            self.backbone = TimmViTTactileEncoder(
+                in_channels,
+                config.tactile_image_size,
+                model_name=config.tactile_encoder_name,
+                weights=config.tactile_encoder_path,
+            )
+            native = tuple(self.backbone.grid)
+        self.out_dim = self.backbone.out_dim
+        self.token_grid = tuple(config.tactile_token_grid) if config.tactile_token_grid else native
+        if any(n % g for n, g in zip(native, self.token_grid, strict=True)):
+            raise ValueError(
+                f"`tactile_token_grid` {self.token_grid} must divide the encoder's grid {native} "
+                "(average pooling, as in the paper's 32x32 -> 16x16)."
+            )
+        self._pool = native != self.token_grid
+        frozen = config.freeze_tactile_encoder
+        self.frozen = (config.tactile_encoder == "timm") if frozen is None else frozen
+        if self.frozen:
+            self.backbone.requires_grad_(False)
+            self.backbone.eval()
+
+    @property
+    def num_tokens(self) -> int:
+        return self.token_grid[0] * self.token_grid[1]
+
+    def train(self, mode: bool = True) -> TactileEncoder:
+        super().train(mode)
+        if self.frozen:
+            self.backbone.eval()  # a frozen encoder keeps dropout/norm statistics fixed
+        return self
+
+    def forward(self, images: Tensor) -> Tensor:
+        """(N, C, H, W) -> (N, num_tokens, out_dim) features, row-major over the token grid."""
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+            grid = self.backbone(images)
+        if self._pool:
+            grid = F.adaptive_avg_pool2d(grid, self.token_grid)
+        return grid.flatten(2).transpose(1, 2)

@@ -1,0 +1,144 @@
+"""CAAT's tactile path as one module: encode, mask, project, position, detect contact, scale.
+
+Every backbone owns one :class:`CAATModule` (attribute ``caat``) and calls :meth:`CAATModule.tokenize`
+to get tactile tokens, their key mask and the contact state; the backbone then places the tokens in its
+own sequence and uses :attr:`CAATModule.scaling` / :attr:`CAATModule.gate` for the fusion mode.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from lerobot_caat.core.contact_detector import ContactDetector, load_contact_detector
+from lerobot_caat.core.fusion import ContactScaling, ModalityGate
+from lerobot_caat.core.masking import dynamic_tactile_mask
+from lerobot_caat.core.tactile_encoder import TactileEncoder
+
+logger = logging.getLogger(__name__)
+
+
+def sincos_2d(rows: int, cols: int, dim: int) -> Tensor:
+    """(rows*cols, dim) fixed 2-D sine/cosine positions (half the channels per axis), row-major."""
+    if dim % 4:
+        raise ValueError(f"2-D sinusoidal positions need a width divisible by 4, got {dim}.")
+    quarter = dim // 4
+    freq = 1.0 / (10000 ** (torch.arange(quarter, dtype=torch.float32) / quarter))
+    ys, xs = torch.meshgrid(
+        torch.arange(rows, dtype=torch.float32), torch.arange(cols, dtype=torch.float32), indexing="ij"
+    )
+    y = ys.reshape(-1, 1) * freq
+    x = xs.reshape(-1, 1) * freq
+    return torch.cat([y.sin(), y.cos(), x.sin(), x.cos()], dim=1)
+
+
+@dataclass
+class TactileTokens:
+    """Tactile tokens of one batch, sensors concatenated (sensor-major, then row-major over the grid)."""
+
+    # (B, S*N, D) projected tokens; masked tokens are exactly zero.
+    tokens: Tensor
+    # (S*N, D) 2-D position + learned sensor embedding (added to queries/keys or tokens by the backbone).
+    pos: Tensor
+    # (B, S*N) True for tokens kept by Dynamic Tactile Masking (all True when masking is off).
+    keep: Tensor
+    # (B, S, N) cosine similarity to the reference tokens.
+    similarity: Tensor
+    # (B, S) contact logits from the detector.
+    contact_logits: Tensor
+    # (B,) bool contact state z used for scaling (any sensor in contact).
+    contact: Tensor
+    # (B, S, N, E) encoder features of the reference (reusable within an episode).
+    reference_features: Tensor
+
+
+class CAATModule(nn.Module):
+    """Shared CAAT modules: tactile encoder, projection, sensor embedding, detector, scaling/gate."""
+
+    def __init__(self, config, dim_model: int):
+        super().__init__()
+        self.config = config
+        self.sensor_keys = list(config.tactile_sensor_keys)
+        channels = config.tactile_channels
+        self.encoder = TactileEncoder(config, channels)
+        self.proj = nn.Linear(self.encoder.out_dim, dim_model)
+        self.sensor_embed = nn.Embedding(len(self.sensor_keys), dim_model)
+        rows, cols = self.encoder.token_grid
+        self.register_buffer("grid_pos", sincos_2d(rows, cols, dim_model), persistent=False)
+        self.contact_detector = ContactDetector(channels, config.contact_detector_channels)
+        if config.contact_detector_path:
+            load_contact_detector(self.contact_detector, config.contact_detector_path)
+            logger.info("Loaded contact detector from %s", config.contact_detector_path)
+        if config.freeze_contact_detector:
+            self.contact_detector.requires_grad_(False)
+        self.scaling = ContactScaling(config.scaling, config.gamma_no_contact, config.gamma_contact)
+        self.gate = ModalityGate() if config.fusion == "gate" else None
+
+    @property
+    def num_sensors(self) -> int:
+        return len(self.sensor_keys)
+
+    @property
+    def tokens_per_sensor(self) -> int:
+        return self.encoder.num_tokens
+
+    @property
+    def num_tokens(self) -> int:
+        return self.num_sensors * self.tokens_per_sensor
+
+    def encode(self, images: Tensor) -> Tensor:
+        """(B, S, C, H, W) -> (B, S, N, E) encoder features."""
+        b, s = images.shape[:2]
+        feats = self.encoder(images.flatten(0, 1))
+        return feats.reshape(b, s, *feats.shape[1:])
+
+    def positions(self) -> Tensor:
+        """(S*N, D): 2-D grid positions plus the learned sensor embedding."""
+        n = self.tokens_per_sensor
+        sensor = self.sensor_embed.weight.repeat_interleave(n, dim=0)
+        return self.grid_pos.repeat(self.num_sensors, 1) + sensor
+
+    def tokenize(
+        self,
+        tactile: Tensor,
+        reference: Tensor,
+        reference_features: Tensor | None = None,
+        contact_labels: Tensor | None = None,
+    ) -> TactileTokens:
+        """Tactile frames and their no-contact references -> masked tokens and contact state.
+
+        Args:
+            tactile, reference: (B, S, C, H, W) processed frames (see ``prepare_tactile``).
+            reference_features: cached ``encode(reference)`` (same episode) to skip re-encoding it.
+            contact_labels: ground-truth labels, used for z only when ``use_ground_truth_contact`` is set
+                and the module is training.
+        """
+        feats = self.encode(tactile)
+        if reference_features is None:
+            with torch.set_grad_enabled(torch.is_grad_enabled() and not self.encoder.frozen):
+                reference_features = self.encode(reference)
+        if self.config.tactile_masking:
+            keep, similarity = dynamic_tactile_mask(feats, reference_features, self.config.mask_threshold)
+        else:
+            similarity = torch.nn.functional.cosine_similarity(
+                feats, reference_features.expand_as(feats), dim=-1
+            )
+            keep = torch.ones_like(similarity, dtype=torch.bool)
+        keep = keep.flatten(1)
+        tokens = self.proj(feats.flatten(1, 2)) * keep.unsqueeze(-1).to(feats.dtype)
+        contact_logits = self.contact_detector(tactile, reference)
+        contact = (torch.sigmoid(contact_logits) > self.config.contact_threshold).any(dim=1)
+        if self.training and self.config.use_ground_truth_contact and contact_labels is not None:
+            contact = contact_labels.reshape(contact_labels.shape[0], -1).amax(dim=1) > 0.5
+        return TactileTokens(
+            tokens=tokens,
+            pos=self.positions(),
+            keep=keep,
+            similarity=similarity,
+            contact_logits=contact_logits,
+            contact=contact,
+            reference_features=reference_features,
+        )

@@ -1,0 +1,320 @@
+"""CAAT on LeRobot's ACT.
+
+Only the units that change are overridden:
+- :class:`CAATACT` (``ACT`` subclass): ``forward`` appends masked tactile tokens to the encoder input,
+  passes their key mask, applies the gate, and hands the decoder a readout description;
+- :class:`CAATACTDecoderLayer` (``ACTDecoderLayer`` subclass): cross-attention becomes the modality-
+  partitioned readout; parameter names are unchanged, so stock ACT checkpoints load.
+Everything else (ResNet backbone, VAE, L1/KL loss, action queue, temporal ensembling, lr groups) is ACT's.
+Without tactile sensors the stock modules and code paths run unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import einops
+import torch
+from lerobot.policies.act.modeling_act import (
+    ACT,
+    ACTDecoder,
+    ACTDecoderLayer,
+    ACTPolicy,
+    ACTTemporalEnsembler,
+)
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+from torch import Tensor, nn
+
+from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE
+from lerobot_caat.core.fusion import ModalityLayout, group_scales, partitioned_attention
+from lerobot_caat.core.policy_mixin import CAATPolicyMixin, TactileInputs
+from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens
+from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
+
+# Private batch keys through which the policy hands CAAT inputs to the model.
+CAAT_INPUTS = "caat.inputs"
+CAAT_RECORD = "caat.record"
+
+
+@dataclass
+class Readout:
+    """How the decoder's action queries read the encoder memory."""
+
+    fusion: str
+    layout: ModalityLayout
+    # (B, L) True for memory tokens that are not keys (masked tactile tokens).
+    key_padding_mask: Tensor | None
+    # Per-group (B,) scales for fusion="caat".
+    scales: list[Tensor] | None = None
+    # When set, each layer appends its (B, Lq, Lk) head-averaged attention weights.
+    weights: list[Tensor] | None = field(default=None)
+
+
+class CAATACTDecoderLayer(ACTDecoderLayer):
+    """ACT decoder layer whose cross-attention follows a :class:`Readout`."""
+
+    def forward(
+        self,
+        x: Tensor,
+        encoder_out: Tensor,
+        decoder_pos_embed: Tensor | None = None,
+        encoder_pos_embed: Tensor | None = None,
+        readout: Readout | None = None,
+    ) -> Tensor:
+        skip = x
+        if self.pre_norm:
+            x = self.norm1(x)
+        q = k = self.maybe_add_pos_embed(x, decoder_pos_embed)
+        x = self.self_attn(q, k, value=x)[0]
+        x = skip + self.dropout1(x)
+        if self.pre_norm:
+            skip = x
+            x = self.norm2(x)
+        else:
+            x = self.norm1(x)
+            skip = x
+        query = self.maybe_add_pos_embed(x, decoder_pos_embed)
+        key = self.maybe_add_pos_embed(encoder_out, encoder_pos_embed)
+        record = readout is not None and readout.weights is not None
+        if readout is not None and readout.fusion == "caat":
+            x, weights = partitioned_attention(
+                self.multihead_attn,
+                query,
+                key,
+                encoder_out,
+                readout.layout,
+                readout.scales,
+                key_padding_mask=readout.key_padding_mask,
+                need_weights=record,
+            )
+        else:
+            mask = None if readout is None else readout.key_padding_mask
+            x, weights = self.multihead_attn(
+                query, key, encoder_out, key_padding_mask=mask, need_weights=record
+            )
+        if record:
+            readout.weights.append(weights.detach())
+        x = skip + self.dropout2(x)
+        if self.pre_norm:
+            skip = x
+            x = self.norm3(x)
+        else:
+            x = self.norm2(x)
+            skip = x
+        x = self.linear2(self.dropout(self.activation(self.linear1(x))))
+        x = skip + self.dropout3(x)
+        if not self.pre_norm:
+            x = self.norm3(x)
+        return x
+
+
+class CAATACTDecoder(ACTDecoder):
+    """ACT's decoder built from :class:`CAATACTDecoderLayer` (same parameter names)."""
+
+    def __init__(self, config: CAATACTConfig):
+        nn.Module.__init__(self)
+        self.layers = nn.ModuleList([CAATACTDecoderLayer(config) for _ in range(config.n_decoder_layers)])
+        self.norm = nn.LayerNorm(config.dim_model)
+
+    def forward(
+        self,
+        x: Tensor,
+        encoder_out: Tensor,
+        decoder_pos_embed: Tensor | None = None,
+        encoder_pos_embed: Tensor | None = None,
+        readout: Readout | None = None,
+    ) -> Tensor:
+        for layer in self.layers:
+            x = layer(x, encoder_out, decoder_pos_embed, encoder_pos_embed, readout=readout)
+        return self.norm(x)
+
+
+class CAATACT(ACT):
+    """ACT whose encoder also sees masked tactile tokens and whose decoder reads modalities separately."""
+
+    def __init__(self, config: CAATACTConfig):
+        super().__init__(config)
+        self.tactile_tokens: TactileTokens | None = None
+        if config.has_tactile:
+            self.decoder = CAATACTDecoder(config)
+            for p in self.decoder.parameters():
+                if p.dim() > 1:
+                    nn.init.xavier_uniform_(p)
+            self.caat = CAATModule(config, config.dim_model)
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, tuple[Tensor, Tensor] | tuple[None, None]]:
+        if not self.config.has_tactile:
+            return super().forward(batch)
+        inputs: TactileInputs = batch[CAAT_INPUTS]
+        mu, log_sigma_x2, latent_sample = self._latent(batch)
+        batch_size = latent_sample.shape[0]
+
+        # Proprio group: latent, robot state, env state (1-D tokens with learned positions).
+        encoder_in_tokens = [self.encoder_latent_input_proj(latent_sample)]
+        encoder_in_pos_embed = list(self.encoder_1d_feature_pos_embed.weight.unsqueeze(1))
+        if self.config.robot_state_feature:
+            encoder_in_tokens.append(self.encoder_robot_state_input_proj(batch[OBS_STATE]))
+        if self.config.env_state_feature:
+            encoder_in_tokens.append(self.encoder_env_state_input_proj(batch[OBS_ENV_STATE]))
+        n_proprio = len(encoder_in_tokens)
+        proprio = torch.stack(encoder_in_tokens, dim=0)
+
+        # Camera group: ResNet feature-map pixels with 2-D sinusoidal positions.
+        cam_tokens, cam_pos = [], []
+        for img in batch.get(OBS_IMAGES, []):
+            cam_features = self.backbone(img)["feature_map"]
+            pos = self.encoder_cam_feat_pos_embed(cam_features).to(dtype=cam_features.dtype)
+            cam_features = self.encoder_img_feat_input_proj(cam_features)
+            cam_tokens.append(einops.rearrange(cam_features, "b c h w -> (h w) b c"))
+            cam_pos.append(einops.rearrange(pos, "b c h w -> (h w) b c"))
+        cams = torch.cat(cam_tokens, dim=0) if cam_tokens else proprio[:0]
+
+        # Tactile group: masked tokens (exactly zero where masked) with grid + sensor positions.
+        tokens = self.caat.tokenize(
+            inputs.tactile, inputs.reference, inputs.reference_features, inputs.labels
+        )
+        self.tactile_tokens = tokens
+        tactile = tokens.tokens.transpose(0, 1)
+        if self.config.fusion == "gate":
+            alpha, one_minus_alpha = self.caat.gate()
+            cams, tactile = cams * alpha, tactile * one_minus_alpha
+
+        encoder_in = torch.cat([proprio, cams, tactile], dim=0)
+        pos_embed = torch.cat(
+            [
+                torch.stack(encoder_in_pos_embed, dim=0),
+                *cam_pos,
+                tokens.pos.unsqueeze(1).to(encoder_in.dtype),
+            ],
+            dim=0,
+        )
+        n_cam = cams.shape[0]
+        layout = ModalityLayout(
+            [
+                (GROUP_PROPRIO, 0, n_proprio),
+                (GROUP_CAMERA, n_proprio, n_proprio + n_cam),
+                (GROUP_TACTILE, n_proprio + n_cam, encoder_in.shape[0]),
+            ]
+        )
+        key_padding_mask = None
+        if self.config.tactile_masking:
+            visible = torch.zeros(batch_size, n_proprio + n_cam, dtype=torch.bool, device=encoder_in.device)
+            key_padding_mask = torch.cat([visible, ~tokens.keep], dim=1)
+
+        encoder_out = self.encoder(encoder_in, pos_embed=pos_embed, key_padding_mask=key_padding_mask)
+        readout = Readout(self.config.fusion, layout, key_padding_mask)
+        if self.config.fusion == "caat":
+            gamma_v, gamma_tau = self.caat.scaling(tokens.contact)
+            readout.scales = group_scales(layout, gamma_v, gamma_tau)
+        record = batch.get(CAAT_RECORD)
+        if record is not None:
+            readout.weights = []
+        decoder_in = torch.zeros(
+            (self.config.chunk_size, batch_size, self.config.dim_model),
+            dtype=pos_embed.dtype,
+            device=pos_embed.device,
+        )
+        decoder_out = self.decoder(
+            decoder_in,
+            encoder_out,
+            encoder_pos_embed=pos_embed,
+            decoder_pos_embed=self.decoder_pos_embed.weight.unsqueeze(1),
+            readout=readout,
+        )
+        if record is not None:
+            record.update(
+                weights=readout.weights,
+                layout=layout,
+                keep=tokens.keep.detach(),
+                similarity=tokens.similarity.detach(),
+                contact=tokens.contact.detach(),
+                contact_prob=torch.sigmoid(tokens.contact_logits).detach(),
+                gammas=None if readout.scales is None else [s.detach() for s in readout.scales],
+            )
+        actions = self.action_head(decoder_out.transpose(0, 1))
+        return actions, (mu, log_sigma_x2)
+
+    def _latent(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None, Tensor]:
+        """ACT's VAE encoder (training) or the zero latent (inference), unchanged from ``ACT.forward``."""
+        batch_size = batch[OBS_STATE].shape[0] if OBS_STATE in batch else batch[OBS_IMAGES][0].shape[0]
+        device = next(iter(self.parameters())).device
+        if not (self.config.use_vae and ACTION in batch and self.training):
+            return (
+                None,
+                None,
+                torch.zeros([batch_size, self.config.latent_dim], dtype=torch.float32, device=device),
+            )
+        cls_embed = einops.repeat(self.vae_encoder_cls_embed.weight, "1 d -> b 1 d", b=batch_size)
+        vae_encoder_input = [cls_embed]
+        if self.config.robot_state_feature:
+            vae_encoder_input.append(self.vae_encoder_robot_state_input_proj(batch[OBS_STATE]).unsqueeze(1))
+        vae_encoder_input.append(self.vae_encoder_action_input_proj(batch[ACTION]))
+        vae_encoder_input = torch.cat(vae_encoder_input, axis=1)
+        pos_embed = self.vae_encoder_pos_enc.clone().detach()
+        cls_joint_is_pad = torch.full(
+            (batch_size, 2 if self.config.robot_state_feature else 1), False, device=vae_encoder_input.device
+        )
+        key_padding_mask = torch.cat([cls_joint_is_pad, batch["action_is_pad"]], axis=1)
+        cls_token_out = self.vae_encoder(
+            vae_encoder_input.permute(1, 0, 2),
+            pos_embed=pos_embed.permute(1, 0, 2),
+            key_padding_mask=key_padding_mask,
+        )[0]
+        latent_pdf_params = self.vae_encoder_latent_output_proj(cls_token_out)
+        mu = latent_pdf_params[:, : self.config.latent_dim]
+        log_sigma_x2 = latent_pdf_params[:, self.config.latent_dim :]
+        return mu, log_sigma_x2, mu + log_sigma_x2.div(2).exp() * torch.randn_like(mu)
+
+
+class CAATACTPolicy(CAATPolicyMixin, ACTPolicy):
+    """ACT policy with CAAT (``--policy.type=caat_act``)."""
+
+    config_class = CAATACTConfig
+    name = "caat_act"
+
+    def __init__(self, config: CAATACTConfig, **kwargs):
+        # ACTPolicy.__init__ hard-codes `ACT(config)`; build CAATACT in its place (same construction order,
+        # so without tactile the parameters equal stock ACT's under the same seed).
+        PreTrainedPolicy.__init__(self, config)
+        config.validate_features()
+        self.config = config
+        self.model = CAATACT(config)
+        if config.temporal_ensemble_coeff is not None:
+            self.temporal_ensembler = ACTTemporalEnsembler(config.temporal_ensemble_coeff, config.chunk_size)
+        self._init_caat_state()
+        self.reset()
+
+    def reset(self):
+        super().reset()
+        self.reset_tactile_reference()
+
+    def _with_caat_inputs(self, batch: dict[str, Tensor]) -> tuple[dict, TactileInputs]:
+        batch = dict(batch)
+        inputs = self.gather_tactile(batch)
+        batch[CAAT_INPUTS] = inputs
+        if self.record_attention:
+            batch[CAAT_RECORD] = self.last_attention
+        return batch, inputs
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor]) -> Tensor:
+        if not self.config.has_tactile:
+            return super().predict_action_chunk(batch)
+        batch, inputs = self._with_caat_inputs(batch)
+        actions = super().predict_action_chunk(batch)
+        self.remember_reference_features(inputs, self.model.tactile_tokens)
+        self.model.tactile_tokens = None
+        return actions
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        if not self.config.has_tactile:
+            return super().forward(batch)
+        batch, inputs = self._with_caat_inputs(batch)
+        loss, loss_dict = super().forward(batch)
+        tokens, self.model.tactile_tokens = self.model.tactile_tokens, None
+        contact_loss, metrics = self.contact_loss(tokens, inputs.labels)
+        loss_dict.update(metrics)
+        if contact_loss is not None and self.config.contact_loss_weight > 0:
+            loss = loss + self.config.contact_loss_weight * contact_loss
+        return loss, loss_dict

@@ -1,0 +1,165 @@
+"""The ``caat_tactile_processor`` step: validate, resize and normalise tactile frames; attach references.
+
+It runs after batching and before device placement and the stock normaliser. Tactile keys are not in the
+policy's ``input_features``, so the stock normaliser never touches them (no ImageNet statistics, no
+division by a zero std); this step applies the one tactile transform (``prepare_tactile``) instead, to
+the current frames and to their references alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from lerobot.configs.types import PipelineFeatureType, PolicyFeature
+from lerobot.processor import (
+    ObservationProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStepRegistry,
+)
+from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from torch import Tensor
+
+from lerobot_caat.core.constants import reference_key
+from lerobot_caat.core.reference import load_reference_image
+from lerobot_caat.core.tactile_images import check_tactile_frame, prepare_tactile
+
+TACTILE_PROCESSOR_NAME = "caat_tactile_processor"
+
+
+@ProcessorStepRegistry.register(TACTILE_PROCESSOR_NAME)
+@dataclass(eq=False)
+class CAATTactileProcessorStep(ObservationProcessorStep):
+    """Checks and prepares tactile observations for a CAAT policy.
+
+    - every tactile key must be present, (..., C, H, W) with ``channels`` channels, and finite;
+    - frames are resized to ``image_size`` and normalised (``prepare_tactile``);
+    - ``reference_mode="key"``: the recorded reference key is prepared the same way and moved to
+      ``<tactile key>.reference``; ``"image"``: the stored blank image is. ``"first_frame"`` references
+      are resolved by the policy (they depend on the episode, which this step cannot see at eval).
+    """
+
+    # Tactile observation keys, in the policy's sensor order.
+    tactile_keys: list[str] = field(default_factory=list)
+    # Channel count every tactile frame must have.
+    channels: int = 3
+    # (height, width) after resizing.
+    image_size: tuple[int, int] = (64, 64)
+    # "symmetric" ([0,1] -> [-1,1]) or "none".
+    normalization: str = "symmetric"
+    # "first_frame", "key" or "image".
+    reference_mode: str = "first_frame"
+    # reference_mode="key": recorded reference key per tactile key.
+    reference_keys: list[str] | None = None
+    # reference_mode="image": image file per tactile key (read once; the pixels are saved as step state).
+    reference_images: list[str] | None = None
+    _reference_frames: Tensor | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self):
+        self.image_size = tuple(self.image_size)
+        if self.reference_mode == "image" and self.reference_images:
+            try:
+                self._reference_frames = torch.stack([load_reference_image(p) for p in self.reference_images])
+            except FileNotFoundError:
+                self._reference_frames = None  # restored by load_state_dict when loading a checkpoint
+            except RuntimeError as e:
+                raise ValueError(f"reference images {self.reference_images} must share one shape: {e}") from e
+
+    def _prepare(self, frame: Tensor) -> Tensor:
+        return prepare_tactile(frame, self.image_size, self.normalization)
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        present = sorted(k for k in observation if k.startswith("observation."))
+        for i, key in enumerate(self.tactile_keys):
+            if key not in observation:
+                raise KeyError(
+                    f"tactile key {key!r} is missing from the observation (expected {len(self.tactile_keys)} "
+                    f"tactile sensors {self.tactile_keys}); observation has {present}."
+                )
+            frame = observation[key]
+            check_tactile_frame(key, frame, self.channels)
+            observation[key] = self._prepare(frame)
+            if self.reference_mode == "key":
+                ref_key = self.reference_keys[i]
+                if ref_key not in observation:
+                    raise KeyError(
+                        f"reference key {ref_key!r} (for {key!r}) is missing; observation has {present}."
+                    )
+                reference = observation.pop(ref_key)
+                check_tactile_frame(ref_key, reference, self.channels)
+                observation[reference_key(key)] = self._prepare(reference)
+            elif self.reference_mode == "image":
+                if self._reference_frames is None:
+                    raise FileNotFoundError(
+                        f"reference images {self.reference_images} were not found and none were restored "
+                        "from the saved preprocessor."
+                    )
+                reference = self._reference_frames[i].to(frame.device)
+                check_tactile_frame(f"reference image {self.reference_images[i]}", reference, self.channels)
+                reference = self._prepare(reference)
+                observation[reference_key(key)] = reference.expand_as(observation[key])
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "tactile_keys": list(self.tactile_keys),
+            "channels": self.channels,
+            "image_size": list(self.image_size),
+            "normalization": self.normalization,
+            "reference_mode": self.reference_mode,
+            "reference_keys": self.reference_keys,
+            "reference_images": self.reference_images,
+        }
+
+    def state_dict(self) -> dict[str, Tensor]:
+        # Blank reference images travel with the checkpoint; other modes keep no tensor state.
+        return {} if self._reference_frames is None else {"reference_frames": self._reference_frames}
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        if "reference_frames" in state:
+            self._reference_frames = state["reference_frames"]
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        obs = features.get(PipelineFeatureType.OBSERVATION, {})
+        for key in self.tactile_keys:
+            if key in obs:
+                obs[key] = PolicyFeature(type=obs[key].type, shape=(obs[key].shape[0], *self.image_size))
+        return features
+
+
+def make_tactile_processor_step(config) -> CAATTactileProcessorStep:
+    """The tactile step for a CAAT config (any backbone)."""
+    return CAATTactileProcessorStep(
+        tactile_keys=config.tactile_sensor_keys,
+        channels=config.tactile_channels,
+        image_size=tuple(config.tactile_image_size),
+        normalization=config.tactile_normalization,
+        reference_mode=config.reference_mode,
+        reference_keys=list(config.reference_keys) if config.reference_keys else None,
+        reference_images=list(config.reference_images) if config.reference_images else None,
+    )
+
+
+def make_caat_pre_post_processors(
+    config, dataset_stats: dict[str, dict[str, Tensor]] | None = None
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """Stock Rename -> Batch -> [caat_tactile_processor] -> Device -> Normalize, and Unnormalize -> cpu.
+
+    The stock step names (``rename_observations_processor``, ``device_processor``,
+    ``normalizer_processor``, ``unnormalizer_processor``) stay, so ``lerobot-eval`` and fine-tuning
+    overrides keep working. Without tactile sensors the pipelines equal the stock ones.
+    """
+    config.split_tactile_features()
+    s = make_default_policy_processor_steps(config, dataset_stats, normalizer_device=config.device)
+    tactile = [make_tactile_processor_step(config)] if config.has_tactile else []
+    return make_policy_processor_pipelines(
+        input_steps=[s.rename_observations, s.add_batch_dim, *tactile, s.to_device, s.normalize],
+        output_steps=[s.unnormalize, s.to_cpu],
+    )

@@ -1,0 +1,108 @@
+"""Helpers shared by the tests: a tiny real LeRobotDataset v3 writer, CLI runner, constants."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+BIN = Path(sys.executable).parent
+TACTILE_KEYS = ["observation.images.tactile_left", "observation.images.tactile_right"]
+CAMERA_KEY = "observation.images.front"
+CAM_SIZE, TACTILE_SIZE, STATE_DIM, ACTION_DIM = 32, 16, 6, 4
+
+# Small enough that a CLI training step takes well under a second on 2 CPU cores.
+TINY_ACT_ARGS = [
+    "--policy.dim_model=32",
+    "--policy.n_heads=2",
+    "--policy.dim_feedforward=64",
+    "--policy.n_encoder_layers=1",
+    "--policy.n_decoder_layers=1",
+    "--policy.n_vae_encoder_layers=1",
+    "--policy.chunk_size=4",
+    "--policy.n_action_steps=4",
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.tactile_image_size=[16,16]",
+    "--policy.tactile_patch_size=4",
+    "--policy.tactile_encoder_dim=16",
+    "--policy.contact_detector_channels=4",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+]
+
+
+def synthetic_tactile_frame(rng: np.random.Generator, contact: bool, size: int = TACTILE_SIZE) -> np.ndarray:
+    """A gel-like frame: constant background plus noise, and a bright blob while in contact."""
+    frame = np.full((size, size, 3), (90, 120, 160), dtype=np.float32) + rng.normal(0, 2, (size, size, 3))
+    if contact:
+        cy, cx = rng.integers(size // 4, 3 * size // 4, size=2)
+        yy, xx = np.mgrid[:size, :size]
+        blob = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * (size / 6) ** 2))
+        frame += 120 * blob[..., None]
+    return np.clip(frame, 0, 255).astype(np.uint8)
+
+
+def write_tactile_dataset(
+    root: Path,
+    repo_id: str = "local/caat_tiny",
+    episodes: int = 3,
+    frames: int = 10,
+    seed: int = 0,
+    contact_at_start: bool = False,
+) -> Path:
+    """Write a real LeRobotDataset v3 (images, not videos): contact starts halfway through each episode."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        CAMERA_KEY: {
+            "dtype": "image",
+            "shape": (CAM_SIZE, CAM_SIZE, 3),
+            "names": ["height", "width", "channels"],
+        },
+        **{
+            k: {
+                "dtype": "image",
+                "shape": (TACTILE_SIZE, TACTILE_SIZE, 3),
+                "names": ["height", "width", "channels"],
+            }
+            for k in TACTILE_KEYS
+        },
+        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
+        "observation.contact": {"dtype": "float32", "shape": (2,), "names": ["left", "right"]},
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
+    }
+    ds = LeRobotDataset.create(repo_id, fps=10, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(seed)
+    for _ in range(episodes):
+        for t in range(frames):
+            contact = contact_at_start or t >= frames // 2
+            ds.add_frame(
+                {
+                    CAMERA_KEY: rng.integers(0, 255, (CAM_SIZE, CAM_SIZE, 3), dtype=np.uint8),
+                    TACTILE_KEYS[0]: synthetic_tactile_frame(rng, contact),
+                    TACTILE_KEYS[1]: synthetic_tactile_frame(rng, contact and t % 2 == 0),
+                    "observation.state": rng.normal(size=STATE_DIM).astype(np.float32),
+                    "observation.contact": np.array([contact, contact and t % 2 == 0], dtype=np.float32),
+                    "action": rng.normal(size=ACTION_DIM).astype(np.float32),
+                    "task": "lift the bottle",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def run_cli(name: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    """Run a LeRobot console script from this venv; fail with its output if it fails."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.run(
+        [str(BIN / name), *args], capture_output=True, text=True, timeout=timeout, env=env, check=False
+    )
+    if proc.returncode != 0:
+        raise AssertionError(
+            f"{name} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-8000:]}"
+        )
+    return proc

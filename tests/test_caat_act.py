@@ -1,0 +1,351 @@
+"""caat_act model and policy: stock-ACT equivalence, references, loading, bad inputs."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+import torch
+from caat_test_utils import ACTION_DIM, CAM_SIZE, CAMERA_KEY, STATE_DIM, TACTILE_KEYS, TACTILE_SIZE
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.act.configuration_act import ACTConfig
+from lerobot.policies.act.modeling_act import ACTPolicy
+
+from lerobot_caat.core.constants import reference_key
+from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
+from lerobot_caat.policies.caat_act.modeling_caat_act import CAATACTPolicy
+from lerobot_caat.processor import CAATTactileProcessorStep
+
+TINY = {
+    "dim_model": 32,
+    "n_heads": 2,
+    "dim_feedforward": 64,
+    "n_encoder_layers": 1,
+    "n_decoder_layers": 2,
+    "n_vae_encoder_layers": 1,
+    "chunk_size": 4,
+    "n_action_steps": 4,
+    "pretrained_backbone_weights": None,
+    "device": "cpu",
+}
+CAAT_TINY = {
+    "tactile_image_size": (16, 16),
+    "tactile_patch_size": 4,
+    "tactile_encoder_dim": 16,
+    "contact_detector_channels": 4,
+}
+
+
+def features(tactile: bool = True, channels: int = 3) -> dict[str, PolicyFeature]:
+    feats = {
+        CAMERA_KEY: PolicyFeature(FeatureType.VISUAL, (3, CAM_SIZE, CAM_SIZE)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+    }
+    if tactile:
+        for key in TACTILE_KEYS:
+            feats[key] = PolicyFeature(FeatureType.VISUAL, (channels, TACTILE_SIZE, TACTILE_SIZE))
+        feats["observation.contact"] = PolicyFeature(FeatureType.STATE, (2,))
+    return feats
+
+
+OUTPUTS = {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
+
+
+def make_policy(seed: int = 0, **overrides) -> CAATACTPolicy:
+    torch.manual_seed(seed)
+    feats = overrides.pop("input_features", None) or features()
+    cfg = CAATACTConfig(
+        input_features=feats, output_features=dict(OUTPUTS), **{**TINY, **CAAT_TINY, **overrides}
+    )
+    return CAATACTPolicy(cfg)
+
+
+def make_batch(b: int = 4, seed: int = 1, tactile: bool = True, references: bool = False) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    batch = {
+        CAMERA_KEY: torch.rand(b, 3, CAM_SIZE, CAM_SIZE, generator=g),
+        "observation.state": torch.randn(b, STATE_DIM, generator=g),
+        "action": torch.randn(b, TINY["chunk_size"], ACTION_DIM, generator=g),
+        "action_is_pad": torch.zeros(b, TINY["chunk_size"], dtype=torch.bool),
+    }
+    if tactile:
+        for key in TACTILE_KEYS:
+            batch[key] = torch.rand(b, 3, TACTILE_SIZE, TACTILE_SIZE, generator=g) * 2 - 1
+            if references:
+                batch[reference_key(key)] = torch.rand(b, 3, TACTILE_SIZE, TACTILE_SIZE, generator=g) * 2 - 1
+        batch["observation.contact"] = torch.randint(0, 2, (b, 2), generator=g).float()
+    return batch
+
+
+# ---------------------------------------------------------------------------------------------
+# Equivalence with stock ACT
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("how", ["use_tactile_false", "empty_tactile_keys"])
+def test_caat_act_without_tactile_is_stock_act(how):
+    torch.manual_seed(0)
+    stock = ACTPolicy(
+        ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY)
+    )
+    switch = {"use_tactile": False} if how == "use_tactile_false" else {"tactile_keys": []}
+    feats = features(tactile=how == "use_tactile_false")
+    caat = make_policy(seed=0, input_features=feats, **switch)
+    if how == "empty_tactile_keys":
+        assert not caat.config.has_tactile
+    stock_sd, caat_sd = stock.state_dict(), caat.state_dict()
+    assert stock_sd.keys() == caat_sd.keys()
+    for k in stock_sd:
+        assert torch.equal(stock_sd[k], caat_sd[k]), k
+    batch = make_batch(tactile=how == "use_tactile_false")
+    torch.manual_seed(3)
+    loss_stock, _ = stock.forward(batch)
+    torch.manual_seed(3)
+    loss_caat, _ = caat.forward(batch)
+    assert torch.equal(loss_stock, loss_caat)
+    stock.eval(), caat.eval()
+    assert torch.equal(stock.select_action(batch), caat.select_action(batch))
+
+
+def test_camera_backbone_never_sees_tactile_images():
+    policy = make_policy()
+    assert list(policy.config.image_features) == [CAMERA_KEY]
+    assert list(policy.config.tactile_features) == TACTILE_KEYS
+    assert "observation.contact" not in policy.config.input_features
+    seen = []
+    policy.model.backbone.register_forward_hook(lambda m, i, o: seen.append(i[0].shape))
+    policy.forward(make_batch(references=True))
+    assert seen == [(4, 3, CAM_SIZE, CAM_SIZE)]
+
+
+@pytest.mark.parametrize(
+    ("fusion", "scaling"), [("caat", "numerical"), ("caat", "learnable"), ("gate", "numerical")]
+)
+def test_training_step_updates_caat_parameters(fusion, scaling):
+    policy = make_policy(fusion=fusion, scaling=scaling)
+    loss, info = policy.forward(make_batch(references=True))
+    assert {
+        "l1_loss",
+        "contact_loss",
+        "contact_accuracy",
+        "tactile_keep_ratio",
+        "contact_rate",
+    } <= info.keys()
+    loss.backward()
+    caat = policy.model.caat
+    assert caat.proj.weight.grad is not None
+    assert caat.contact_detector.head[-1].weight.grad is not None
+    if scaling == "learnable":
+        assert caat.scaling.gate_logits.grad is not None
+    if fusion == "gate":
+        assert caat.gate.gate_logit.grad is not None and caat.gate.gate_logit.grad.abs() > 0
+
+
+def test_caat_readout_uses_contact_gammas_and_fully_masked_tactile_reads_zero():
+    policy = make_policy(fusion="caat", use_ground_truth_contact=True)
+    policy.train()
+    batch = make_batch(references=True)
+    batch["observation.contact"] = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+    # sample 2: tactile identical to its reference -> every tactile token masked
+    for key in TACTILE_KEYS:
+        batch[key][2] = batch[reference_key(key)][2]
+    with policy.capture_attention() as rec:
+        policy.forward(batch)
+    layout = rec["layout"]
+    cam, tac = layout.group_slice(1), layout.group_slice(2)
+    w = rec["weights"][0]  # (B, Lq, Lk)
+    torch.testing.assert_close(w[:, :, cam].sum(-1)[:, 0], torch.tensor([0.7, 0.3, 0.7, 0.3]))
+    torch.testing.assert_close(w[[0, 1, 3], :, tac].sum(-1)[:, 0], torch.tensor([0.3, 0.7, 0.7]))
+    assert not rec["keep"][2].any() and torch.count_nonzero(w[2, :, tac]) == 0
+    assert len(rec["weights"]) == TINY["n_decoder_layers"]
+    assert not policy.record_attention
+
+
+def test_masking_off_keeps_every_tactile_token():
+    policy = make_policy(tactile_masking=False)
+    with policy.capture_attention() as rec:
+        policy.forward(make_batch(references=True))
+    assert rec["keep"].all()
+
+
+# ---------------------------------------------------------------------------------------------
+# References
+# ---------------------------------------------------------------------------------------------
+
+
+def test_eval_reference_is_recaptured_after_each_reset_and_never_leaks():
+    policy = make_policy(n_action_steps=1)
+    policy.eval()
+    first, second, third = make_batch(1, seed=1), make_batch(1, seed=2), make_batch(1, seed=3)
+    policy.select_action(first)
+    captured = policy._episode_reference.frames.clone()
+    torch.testing.assert_close(captured[:, 0], first[TACTILE_KEYS[0]])
+    policy.select_action(second)  # same episode: reference unchanged
+    assert torch.equal(policy._episode_reference.frames, captured)
+    policy.reset()  # lerobot-eval only calls policy.reset() between episodes
+    assert policy._episode_reference.frames is None
+    policy.select_action(third)
+    torch.testing.assert_close(policy._episode_reference.frames[:, 1], third[TACTILE_KEYS[1]])
+
+
+def test_frozen_encoder_encodes_the_reference_once_per_episode():
+    policy = make_policy(freeze_tactile_encoder=True, n_action_steps=1)
+    policy.eval()
+    calls = []
+    policy.model.caat.encoder.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    for seed in range(3):
+        policy.select_action(make_batch(1, seed=seed))
+    # first step encodes current + reference (2 sensors each); later steps the current frames only
+    assert calls == [2, 2, 2, 2]
+    policy.reset()
+    calls.clear()
+    policy.select_action(make_batch(1, seed=5))
+    assert len(calls) == 2
+
+
+def test_training_reference_is_first_frame_of_the_same_episode(tactile_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    repo_id, root = tactile_dataset
+    ds = LeRobotDataset(repo_id, root=root)
+    policy = make_policy()
+    policy.config._runtime_dataset_meta = ds.meta
+    # a shuffled batch of frames from different episodes
+    idx = [25, 3, 14, 9]
+    items = [ds[i] for i in idx]
+    batch = {k: torch.stack([it[k] for it in items]) for k in [*TACTILE_KEYS, "episode_index"]}
+    from lerobot_caat.core.tactile_images import prepare_tactile
+
+    for key in TACTILE_KEYS:
+        batch[key] = prepare_tactile(batch[key], (16, 16), "symmetric")
+    inputs = policy.gather_tactile(batch)
+    for row, i in enumerate(idx):
+        ep = int(ds[i]["episode_index"])
+        first = ds[int(ds.meta.episodes["dataset_from_index"][ep])]
+        for s, key in enumerate(TACTILE_KEYS):
+            expected = prepare_tactile(first[key], (16, 16), "symmetric")
+            torch.testing.assert_close(inputs.reference[row, s], expected, atol=0, rtol=0)
+
+
+def test_training_first_frame_without_dataset_meta_is_a_clear_error():
+    policy = make_policy()
+    batch = make_batch()
+    batch["episode_index"] = torch.tensor([0, 1, 0, 1])
+    with pytest.raises(RuntimeError, match="_runtime_dataset_meta"):
+        policy.forward(batch)
+
+
+def test_key_mode_without_processor_reference_is_a_clear_error():
+    policy = make_policy(reference_mode="key", reference_keys=["a_ref", "b_ref"])
+    with pytest.raises(KeyError, match="caat_tactile_processor"):
+        policy.forward(make_batch())
+
+
+# ---------------------------------------------------------------------------------------------
+# Save / load
+# ---------------------------------------------------------------------------------------------
+
+
+def test_save_load_round_trip_is_exact(tmp_path):
+    policy = make_policy(fusion="caat", scaling="learnable")
+    policy.save_pretrained(tmp_path)
+    loaded = CAATACTPolicy.from_pretrained(tmp_path)
+    assert (
+        loaded.config.type == "caat_act" and loaded.config.tactile_features == policy.config.tactile_features
+    )
+    assert loaded.newly_initialized_keys == []
+    for k, v in policy.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k]), k
+    policy.eval()
+    batch = make_batch(2, references=True)
+    assert torch.equal(policy.predict_action_chunk(batch), loaded.predict_action_chunk(batch))
+
+
+def test_stock_act_checkpoint_loads_into_caat_act(tmp_path, caplog):
+    torch.manual_seed(0)
+    stock = ACTPolicy(
+        ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY)
+    )
+    stock.save_pretrained(tmp_path)
+    cfg = CAATACTConfig(input_features=features(), output_features=dict(OUTPUTS), **TINY, **CAAT_TINY)
+    with caplog.at_level(logging.WARNING):
+        policy = CAATACTPolicy.from_pretrained(tmp_path, config=cfg)
+    caat_keys = sorted(k for k in policy.state_dict() if k.startswith("model.caat."))
+    assert policy.newly_initialized_keys == caat_keys and caat_keys
+    assert "newly initialised CAAT modules" in caplog.text and "caat.encoder" in caplog.text
+    for k, v in stock.state_dict().items():
+        assert torch.equal(v, policy.state_dict()[k]), k
+
+
+def test_checkpoint_that_does_not_fit_is_rejected(tmp_path):
+    torch.manual_seed(0)
+    stock_cfg = ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY)
+    stock_cfg.use_vae = False
+    ACTPolicy(stock_cfg).save_pretrained(tmp_path)
+    cfg = CAATACTConfig(input_features=features(), output_features=dict(OUTPUTS), **TINY, **CAAT_TINY)
+    with pytest.raises(ValueError, match="does not fit"):
+        CAATACTPolicy.from_pretrained(tmp_path, config=cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad inputs
+# ---------------------------------------------------------------------------------------------
+
+
+def test_no_tactile_key_found():
+    feats = features(tactile=False)
+    feats["observation.images.wrist"] = PolicyFeature(FeatureType.VISUAL, (3, CAM_SIZE, CAM_SIZE))
+    with pytest.raises(ValueError, match=r"No tactile key found.*observation.images.wrist"):
+        make_policy(input_features=feats)
+
+
+def test_tactile_keys_naming_a_missing_key():
+    with pytest.raises(KeyError, match="observation.images.gelsight"):
+        make_policy(tactile_keys=["observation.images.gelsight"])
+
+
+def test_tactile_sensors_with_different_channel_counts():
+    feats = features()
+    feats[TACTILE_KEYS[1]] = PolicyFeature(FeatureType.VISUAL, (1, TACTILE_SIZE, TACTILE_SIZE))
+    with pytest.raises(ValueError, match="same channel count"):
+        make_policy(input_features=feats)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("fusion", "sum", "`fusion` must be one of"),
+        ("scaling", "soft", "`scaling` must be one of"),
+        ("reference_mode", "last", "`reference_mode` must be one of"),
+        ("mask_threshold", 1.5, "mask_threshold"),
+        ("tactile_image_size", (30, 30), "divisible"),
+    ],
+)
+def test_bad_config_values_are_named(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        make_policy(**{field: value})
+
+
+def test_fewer_sensors_than_the_checkpoint_was_trained_with():
+    policy = make_policy()
+    policy.eval()
+    batch = make_batch(1)
+    del batch[TACTILE_KEYS[1]]
+    with pytest.raises(KeyError, match=r"trained with 2 tactile sensors"):
+        policy.select_action(batch)
+
+
+def test_processor_step_rejects_nan_wrong_channels_and_missing_key():
+    step = CAATTactileProcessorStep(tactile_keys=TACTILE_KEYS, channels=3, image_size=(16, 16))
+    good = {k: torch.rand(1, 3, 16, 16) for k in TACTILE_KEYS}
+    step.observation(dict(good))
+    bad = dict(good)
+    bad[TACTILE_KEYS[0]] = torch.full((1, 3, 16, 16), float("nan"))
+    with pytest.raises(ValueError, match=r"tactile_left.*NaN"):
+        step.observation(bad)
+    bad = dict(good)
+    bad[TACTILE_KEYS[1]] = torch.rand(1, 1, 16, 16)
+    with pytest.raises(ValueError, match=r"tactile_right.*1 channels, expected 3"):
+        step.observation(bad)
+    with pytest.raises(KeyError, match=r"tactile_right.*expected 2 tactile sensors"):
+        step.observation({TACTILE_KEYS[0]: torch.rand(1, 3, 16, 16)})

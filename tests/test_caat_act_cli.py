@@ -1,0 +1,103 @@
+"""End to end through LeRobot's real `lerobot-train` CLI: every fusion mode, load, act, resume."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+import torch
+from caat_test_utils import (
+    CAM_SIZE,
+    CAMERA_KEY,
+    STATE_DIM,
+    TACTILE_KEYS,
+    TACTILE_SIZE,
+    TINY_ACT_ARGS,
+    run_cli,
+)
+
+
+def train(dataset, out: Path, *extra: str, steps: int = 2) -> Path:
+    repo_id, root = dataset
+    run_cli(
+        "lerobot-train",
+        "--policy.type=caat_act",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        f"--output_dir={out}",
+        f"--steps={steps}",
+        "--batch_size=4",
+        f"--save_freq={steps}",
+        "--log_freq=1",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        *TINY_ACT_ARGS,
+        *extra,
+    )
+    return out / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+
+
+@pytest.mark.parametrize(
+    ("fusion", "scaling"),
+    [("caat", "binary"), ("caat", "learnable"), ("concat", "numerical"), ("gate", "numerical")],
+)
+def test_lerobot_train_each_fusion_mode(tactile_dataset, tmp_path, fusion, scaling):
+    ckpt = train(
+        tactile_dataset, tmp_path / "out", f"--policy.fusion={fusion}", f"--policy.scaling={scaling}"
+    )
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["type"] == "caat_act" and config["fusion"] == fusion and config["scaling"] == scaling
+    assert sorted(config["tactile_features"]) == TACTILE_KEYS
+    assert "observation.contact" not in config["input_features"]
+
+
+def raw_observation(seed: int) -> dict[str, torch.Tensor]:
+    """What lerobot-eval hands the preprocessor: unbatched CHW float images in [0, 1], a state vector."""
+    g = torch.Generator().manual_seed(seed)
+    obs = {CAMERA_KEY: torch.rand(3, CAM_SIZE, CAM_SIZE, generator=g)}
+    for key in TACTILE_KEYS:
+        obs[key] = torch.rand(3, TACTILE_SIZE, TACTILE_SIZE, generator=g)
+    obs["observation.state"] = torch.randn(STATE_DIM, generator=g)
+    return obs
+
+
+def test_lerobot_train_load_act_and_resume(tactile_dataset, tmp_path):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_caat.policies.caat_act.modeling_caat_act import CAATACTPolicy
+
+    out = tmp_path / "out"
+    ckpt = train(tactile_dataset, out)  # fusion=caat, scaling=numerical (the defaults)
+    steps = [s["registry_name"] for s in json.loads((ckpt / "policy_preprocessor.json").read_text())["steps"]]
+    assert steps == [
+        "rename_observations_processor",
+        "to_batch_processor",
+        "caat_tactile_processor",
+        "device_processor",
+        "normalizer_processor",
+    ]
+
+    policy = CAATACTPolicy.from_pretrained(ckpt)
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    policy.reset()
+    actions = []
+    for t in range(5):
+        action = postprocessor(policy.select_action(preprocessor(raw_observation(t))))
+        assert action.shape == (1, 4) and torch.isfinite(action).all()
+        actions.append(action)
+    # the first observation after reset became the reference, processed like the current frame
+    first = preprocessor(raw_observation(0))
+    torch.testing.assert_close(policy._episode_reference.frames[:, 0], first[TACTILE_KEYS[0]])
+
+    proc = run_cli(
+        "lerobot-train",
+        f"--config_path={out / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}",
+        "--resume=true",
+        "--steps=4",
+        "--save_freq=2",
+    )
+    log = proc.stdout + proc.stderr
+    assert re.search(r"step:3 ", log) and not re.search(r"step:1 ", log), log[-3000:]
+    assert (out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()

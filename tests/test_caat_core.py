@@ -1,0 +1,329 @@
+"""Exact tests of CAAT's shared core: masking, scaling, gate, partitioned readout, encoders, detector."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import pytest
+import torch
+from torch import nn
+
+from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE
+from lerobot_caat.core.contact_detector import (
+    ContactDetector,
+    contact_loss_and_accuracy,
+    load_contact_detector,
+    save_contact_detector,
+)
+from lerobot_caat.core.fusion import (
+    ContactScaling,
+    ModalityGate,
+    ModalityLayout,
+    group_scales,
+    partitioned_attention,
+)
+from lerobot_caat.core.masking import dynamic_tactile_mask
+from lerobot_caat.core.tactile_encoder import TactileEncoder
+from lerobot_caat.core.tactile_images import check_tactile_frame, prepare_tactile
+
+# ---------------------------------------------------------------------------------------------
+# Dynamic Tactile Masking
+# ---------------------------------------------------------------------------------------------
+
+
+def test_mask_threshold_is_inclusive_and_exact():
+    ref = torch.tensor([[[1.0, 0.0]] * 4])  # (1, 4, 2)
+    # cosine similarities 1.0, 0.8 (exactly rho: masked), 0.6, -1.0
+    cur = torch.tensor([[[2.0, 0.0], [0.8, 0.6], [0.6, 0.8], [-1.0, 0.0]]])
+    keep, sim = dynamic_tactile_mask(cur, ref, threshold=0.8)
+    torch.testing.assert_close(sim, torch.tensor([[1.0, 0.8, 0.6, -1.0]]))
+    assert keep.tolist() == [[False, False, True, True]]
+
+
+def test_mask_identical_frame_masks_everything_and_tokens_are_zeroed():
+    config = _core_config()
+    from lerobot_caat.core.tactile_tokenizer import CAATModule
+
+    module = CAATModule(config, dim_model=16)
+    frames = torch.rand(2, 2, 3, 16, 16) * 2 - 1
+    out = module.tokenize(frames, frames.clone())
+    assert not out.keep.any()
+    assert torch.count_nonzero(out.tokens) == 0
+    changed = frames.clone()
+    changed[:, 0, :, :4, :4] = 1.0  # one patch of sensor 0 changes
+    out = module.tokenize(changed, frames)
+    assert out.keep[:, : module.tokens_per_sensor].any() and not out.keep[:, module.tokens_per_sensor :].any()
+    assert torch.equal(out.tokens[~out.keep], torch.zeros_like(out.tokens[~out.keep]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Contact-aware scaling and gate
+# ---------------------------------------------------------------------------------------------
+
+
+def test_numerical_and_binary_gamma_selection():
+    z = torch.tensor([False, True])
+    gv, gt = ContactScaling("numerical", (0.7, 0.3), (0.3, 0.7))(z)
+    torch.testing.assert_close(gv, torch.tensor([0.7, 0.3]))
+    torch.testing.assert_close(gt, torch.tensor([0.3, 0.7]))
+    gv, gt = ContactScaling("binary", (0.7, 0.3), (0.3, 0.7))(z)
+    assert gv.tolist() == [1.0, 0.0] and gt.tolist() == [0.0, 1.0]
+
+
+def test_learnable_scaling_is_sigmoid_per_state_and_trainable():
+    scaling = ContactScaling("learnable", (0.7, 0.3), (0.3, 0.7))
+    gv, gt = scaling(torch.tensor([False, True]))
+    torch.testing.assert_close(gv, torch.tensor([0.7, 0.3]))
+    torch.testing.assert_close(gt, 1 - gv)
+    (gv * torch.tensor([1.0, 2.0])).sum().backward()
+    assert scaling.gate_logits.grad is not None and (scaling.gate_logits.grad != 0).all()
+
+
+def test_gate_is_sigmoid_of_one_scalar():
+    gate = ModalityGate()
+    alpha, rest = gate()
+    assert alpha.item() == 0.5 and rest.item() == 0.5
+    with torch.no_grad():
+        gate.gate_logit.fill_(2.0)
+    alpha, rest = gate()
+    torch.testing.assert_close(alpha, torch.sigmoid(torch.tensor([2.0])))
+    torch.testing.assert_close(alpha + rest, torch.ones(1))
+
+
+# ---------------------------------------------------------------------------------------------
+# Partitioned readout
+# ---------------------------------------------------------------------------------------------
+
+
+def _mha(dim=8, heads=2):
+    torch.manual_seed(0)
+    mha = nn.MultiheadAttention(dim, heads)
+    mha.eval()
+    return mha
+
+
+def _manual_readout(mha, q, k, v, groups, scales, kpm=None):
+    """Reference implementation: each group attended with its own softmax (paper Eq. 9-11)."""
+    total = 0
+    for (_, a, b), s in zip(groups, scales, strict=True):
+        mask = None if kpm is None else kpm[:, a:b]
+        if mask is not None and mask.all(dim=1).any():
+            assert mask.all(dim=1).all(), "test helper handles fully-masked groups batch-wide only"
+            continue
+        # value readout before the output projection, so strip the bias and add it once at the end.
+        out, _ = mha(q, k[a:b], v[a:b], key_padding_mask=mask)
+        total = total + s[None, :, None] * (out - mha.out_proj.bias)
+    return total + mha.out_proj.bias
+
+
+def test_partitioned_attention_is_a_separate_softmax_per_group():
+    mha = _mha()
+    q, k, v = torch.randn(3, 2, 8), torch.randn(7, 2, 8), torch.randn(7, 2, 8)
+    layout = ModalityLayout([(GROUP_PROPRIO, 0, 2), (GROUP_CAMERA, 2, 5), (GROUP_TACTILE, 5, 7)])
+    scales = group_scales(layout, torch.tensor([0.7, 0.3]), torch.tensor([0.3, 0.7]))
+    out, weights = partitioned_attention(mha, q, k, v, layout, scales, need_weights=True)
+    torch.testing.assert_close(
+        out, _manual_readout(mha, q, k, v, layout.groups, scales), atol=1e-6, rtol=1e-5
+    )
+    # each group's weights sum to its scale, per query
+    for (_, a, b), s in zip(layout.groups, scales, strict=True):
+        torch.testing.assert_close(weights[..., a:b].sum(-1), s[:, None].expand(2, 3))
+
+
+def test_fully_masked_group_contributes_exactly_zero():
+    mha = _mha()
+    q, k, v = torch.randn(3, 2, 8), torch.randn(7, 2, 8), torch.randn(7, 2, 8)
+    layout = ModalityLayout([(GROUP_PROPRIO, 0, 2), (GROUP_CAMERA, 2, 5), (GROUP_TACTILE, 5, 7)])
+    kpm = torch.zeros(2, 7, dtype=torch.bool)
+    kpm[:, 5:] = True  # every tactile token masked
+    scales = group_scales(layout, torch.tensor([0.3, 0.3]), torch.tensor([0.7, 0.7]))
+    out, weights = partitioned_attention(
+        mha, q, k, v, layout, scales, key_padding_mask=kpm, need_weights=True
+    )
+    assert torch.isfinite(out).all()
+    assert torch.count_nonzero(weights[..., 5:]) == 0
+    # identical to the readout over proprio + camera alone
+    without = ModalityLayout([(GROUP_PROPRIO, 0, 2), (GROUP_CAMERA, 2, 5)])
+    ref, _ = partitioned_attention(mha, q, k[:5], v[:5], without, scales[:2])
+    torch.testing.assert_close(out, ref, atol=0, rtol=0)
+    # and partially masked groups renormalise over their kept keys only
+    kpm2 = torch.zeros(2, 7, dtype=torch.bool)
+    kpm2[:, 6] = True
+    out2, w2 = partitioned_attention(mha, q, k, v, layout, scales, key_padding_mask=kpm2, need_weights=True)
+    assert torch.count_nonzero(w2[..., 6]) == 0
+    torch.testing.assert_close(w2[..., 5], scales[2][:, None].expand(2, 3))
+
+
+def test_partitioned_attention_gradients_are_finite_with_fully_masked_group():
+    mha = _mha()
+    mha.train()
+    q = torch.randn(3, 2, 8, requires_grad=True)
+    k, v = torch.randn(7, 2, 8), torch.randn(7, 2, 8)
+    layout = ModalityLayout([(GROUP_PROPRIO, 0, 2), (GROUP_CAMERA, 2, 5), (GROUP_TACTILE, 5, 7)])
+    kpm = torch.zeros(2, 7, dtype=torch.bool)
+    kpm[0, 5:] = True
+    scales = group_scales(layout, torch.ones(2), torch.ones(2))
+    out, _ = partitioned_attention(mha, q, k, v, layout, scales, key_padding_mask=kpm)
+    out.sum().backward()
+    assert torch.isfinite(q.grad).all() and torch.isfinite(mha.in_proj_weight.grad).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# Tactile transform, encoders, detector
+# ---------------------------------------------------------------------------------------------
+
+
+def test_prepare_tactile_resizes_and_maps_to_symmetric_range():
+    frame = torch.full((2, 3, 32, 32), 0.25)
+    out = prepare_tactile(frame, (16, 16), "symmetric")
+    assert out.shape == (2, 3, 16, 16)
+    torch.testing.assert_close(out, torch.full_like(out, -0.5))
+    u8 = torch.full((3, 16, 16), 255, dtype=torch.uint8)
+    torch.testing.assert_close(prepare_tactile(u8, (16, 16), "none"), torch.ones(3, 16, 16))
+
+
+@pytest.mark.parametrize(
+    ("frame", "message"),
+    [
+        (torch.full((2, 3, 4, 4), float("nan")), "NaN"),
+        (torch.full((2, 3, 4, 4), float("inf")), "NaN/inf"),
+        (torch.zeros(2, 1, 4, 4), "1 channels, expected 3"),
+        (torch.zeros(4, 4), "(..., C, H, W)"),
+    ],
+)
+def test_bad_tactile_frames_name_the_key(frame, message):
+    with pytest.raises((ValueError, TypeError)) as err:
+        check_tactile_frame("observation.images.tactile_left", frame, channels=3)
+    assert "observation.images.tactile_left" in str(err.value) and message in str(err.value)
+
+
+def _core_config(**overrides):
+    base = {
+        "tactile_encoder": "patch",
+        "tactile_encoder_dim": 16,
+        "tactile_patch_size": 4,
+        "tactile_image_size": (16, 16),
+        "tactile_token_grid": None,
+        "freeze_tactile_encoder": None,
+        "tactile_encoder_name": None,
+        "tactile_encoder_path": None,
+        "tactile_sensor_keys": ["observation.images.tactile_left", "observation.images.tactile_right"],
+        "tactile_channels": 3,
+        "contact_detector_channels": 4,
+        "contact_detector_path": None,
+        "freeze_contact_detector": False,
+        "scaling": "numerical",
+        "gamma_no_contact": (0.7, 0.3),
+        "gamma_contact": (0.3, 0.7),
+        "fusion": "caat",
+        "tactile_masking": True,
+        "mask_threshold": 0.8,
+        "contact_threshold": 0.5,
+        "use_ground_truth_contact": False,
+    }
+    base.update(overrides)
+    return SimpleNamespace(**base)
+
+
+def test_patch_encoder_grid_and_average_pooling():
+    enc = TactileEncoder(_core_config(tactile_token_grid=(2, 2)), in_channels=3)
+    assert enc.num_tokens == 4 and not enc.frozen
+    out = enc(torch.rand(5, 3, 16, 16))
+    assert out.shape == (5, 4, 16)
+    with pytest.raises(ValueError, match="must divide"):
+        TactileEncoder(_core_config(tactile_token_grid=(3, 3)), in_channels=3)
+
+
+def _tiny_vit_folder(tmp_path, with_config=True):
+    import timm
+    from safetensors.torch import save_file
+
+    vit = timm.create_model("vit_tiny_patch16_224", pretrained=False, num_classes=0, img_size=32, in_chans=3)
+    folder = tmp_path / "tiny_tactile_vit"
+    folder.mkdir()
+    save_file({k: v.contiguous() for k, v in vit.state_dict().items()}, str(folder / "model.safetensors"))
+    if with_config:
+        (folder / "config.json").write_text(json.dumps({"architecture": "vit_tiny_patch16_224"}))
+    return vit, folder
+
+
+def test_timm_encoder_loads_local_checkpoint_frozen_and_pooled(tmp_path):
+    vit, folder = _tiny_vit_folder(tmp_path)
+    cfg = _core_config(tactile_encoder="timm", tactile_encoder_path=str(folder), tactile_image_size=(32, 32))
+    enc = TactileEncoder(cfg, in_channels=3)
+    assert enc.frozen and not any(p.requires_grad for p in enc.parameters())
+    x = torch.rand(2, 3, 32, 32)
+    vit.eval()
+    expected = vit.forward_features(x)[:, vit.num_prefix_tokens :]
+    torch.testing.assert_close(enc(x), expected)
+    # a single weight file plus the timm name works too, with 2x2 -> 1x1 pooling (paper: 32x32 -> 16x16)
+    cfg = _core_config(
+        tactile_encoder="timm",
+        tactile_encoder_name="vit_tiny_patch16_224",
+        tactile_encoder_path=str(folder / "model.safetensors"),
+        tactile_image_size=(32, 32),
+        tactile_token_grid=(1, 1),
+    )
+    torch.testing.assert_close(TactileEncoder(cfg, 3)(x)[:, 0], expected.mean(1), atol=1e-5, rtol=1e-5)
+
+
+def test_timm_encoder_from_hub_id_uses_hf_hub_download(tmp_path, monkeypatch):
+    """The Hub is unreachable here: hf_hub_download is the one thing mocked."""
+    _, folder = _tiny_vit_folder(tmp_path)
+    calls = []
+
+    def fake_download(repo_id, filename, **kw):
+        calls.append((repo_id, filename))
+        return str(folder / filename)
+
+    monkeypatch.setattr("huggingface_hub.hf_hub_download", fake_download)
+    cfg = _core_config(
+        tactile_encoder="timm", tactile_encoder_path="someone/tactile-vit", tactile_image_size=(32, 32)
+    )
+    enc = TactileEncoder(cfg, in_channels=3)
+    assert ("someone/tactile-vit", "config.json") in calls and (
+        "someone/tactile-vit",
+        "model.safetensors",
+    ) in calls
+    assert enc(torch.rand(1, 3, 32, 32)).shape == (1, 4, 192)
+
+
+def test_timm_encoder_errors_are_clear(tmp_path):
+    cfg = _core_config(
+        tactile_encoder="timm", tactile_encoder_path=str(tmp_path), tactile_image_size=(32, 32)
+    )
+    with pytest.raises(ValueError, match="tactile_encoder_name"):
+        TactileEncoder(cfg, 3)
+    cfg = _core_config(
+        tactile_encoder="timm",
+        tactile_encoder_name="vit_tiny_patch16_224",
+        tactile_encoder_path=str(tmp_path),
+    )
+    with pytest.raises(FileNotFoundError, match="no weight file"):
+        TactileEncoder(cfg, 3)
+
+
+def test_contact_detector_loss_accuracy_and_frozen_reload(tmp_path):
+    det = ContactDetector(3, channels=4)
+    cur, ref = torch.rand(4, 2, 3, 16, 16), torch.rand(4, 2, 3, 16, 16)
+    logits = det(cur, ref)
+    assert logits.shape == (4, 2)
+    labels = torch.tensor([[1.0, 0.0], [0.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    loss, acc = contact_loss_and_accuracy(logits, labels, torch.sigmoid(logits) > 0.5, 0.5)
+    torch.testing.assert_close(loss, nn.functional.binary_cross_entropy_with_logits(logits, labels))
+    torch.testing.assert_close(acc, ((torch.sigmoid(logits) > 0.5) == labels.bool()).float().mean())
+    # per-frame labels: contact on any sensor
+    frame_loss, _ = contact_loss_and_accuracy(logits, labels.amax(1), torch.ones(4, dtype=torch.bool), 0.5)
+    torch.testing.assert_close(
+        frame_loss, nn.functional.binary_cross_entropy_with_logits(logits.amax(1), labels.amax(1))
+    )
+    path = tmp_path / "detector.safetensors"
+    save_contact_detector(det, path)
+    other = ContactDetector(3, channels=4)
+    load_contact_detector(other, path)
+    torch.testing.assert_close(other(cur, ref), logits)
+    with pytest.raises(ValueError, match="do not match"):
+        load_contact_detector(ContactDetector(3, channels=8), path)
+    with pytest.raises(FileNotFoundError, match="contact_detector_path"):
+        load_contact_detector(other, tmp_path / "missing.safetensors")
