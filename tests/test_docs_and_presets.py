@@ -1,0 +1,57 @@
+"""The README's config table and the train presets stay in sync with the code."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+from lerobot.configs.train import TrainPipelineConfig
+
+import lerobot_caat  # noqa: F401
+from lerobot_caat.core.config import CAATConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_readme_documents_every_caat_field():
+    readme = (ROOT / "README.md").read_text()
+    missing = [f.name for f in dataclasses.fields(CAATConfig) if f"| `{f.name}` |" not in readme]
+    assert not missing, f"README config table lacks {missing}"
+
+
+def test_readme_names_the_two_setup_commands():
+    readme = (ROOT / "README.md").read_text()
+    assert "bash examples/main_job.sh" in readme and "bash examples/run_tests.sh" in readme
+    assert "examples/run_tests.sh" in (ROOT / ".ci" / "run").read_text()
+
+
+@pytest.mark.parametrize("preset", sorted(p.name for p in (ROOT / "configs").glob("*.json")))
+def test_presets_parse_as_lerobot_train_configs(preset):
+    cfg = TrainPipelineConfig.from_pretrained(
+        str(ROOT / "configs" / preset), cli_args=["--dataset.repo_id=local/x"]
+    )
+    raw = json.loads((ROOT / "configs" / preset).read_text())
+    assert cfg.policy.type == raw["policy"]["type"]
+    for key, value in raw["policy"].items():
+        if key != "type":
+            got = getattr(cfg.policy, key)
+            assert (list(got) if isinstance(got, tuple) else got) == value, key
+
+
+def test_paper_preset_has_the_paper_settings():
+    cfg = TrainPipelineConfig.from_pretrained(
+        str(ROOT / "configs/caat_act_paper.json"), cli_args=["--dataset.repo_id=x"]
+    )
+    p = cfg.policy
+    assert (p.dim_model, p.n_encoder_layers, p.n_decoder_layers, p.chunk_size, cfg.batch_size) == (
+        512,
+        4,
+        7,
+        50,
+        64,
+    )
+    assert (p.optimizer_lr, p.optimizer_weight_decay, p.mask_threshold) == (1e-5, 1e-4, 0.8)
+    assert tuple(p.gamma_no_contact) == (0.7, 0.3) and tuple(p.gamma_contact) == (0.3, 0.7)
+    assert tuple(p.tactile_image_size) == (256, 256) and tuple(p.tactile_token_grid) == (16, 16)
