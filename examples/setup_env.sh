@@ -64,7 +64,7 @@ WANT="$(cat "$ROOT/pyproject.toml" | sha256sum | cut -d' ' -f1) $EXTRAS"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
     echo "[setup] pip install -e .[$EXTRAS] (first time: torch + lerobot, a few minutes)"
     "$PY" -m pip install -q --upgrade pip >/dev/null
-    "$PY" -m pip install -q -e "$ROOT[$EXTRAS]"
+    "$PY" -m pip install -q -e "$ROOT[$EXTRAS]" 2> >(grep -v "WARNING: Location" >&2)
     echo "$WANT" > "$STAMP"
 fi
 

@@ -349,3 +349,26 @@ def test_processor_step_rejects_nan_wrong_channels_and_missing_key():
         step.observation(bad)
     with pytest.raises(KeyError, match=r"tactile_right.*expected 2 tactile sensors"):
         step.observation({TACTILE_KEYS[0]: torch.rand(1, 3, 16, 16)})
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"temporal_ensemble_coeff": 0.01, "n_action_steps": 1}, {"use_vae": False}, {"pre_norm": True}],
+)
+def test_act_options_keep_working(options):
+    policy = make_policy(**options)
+    loss, _ = policy.forward(make_batch(references=True))
+    loss.backward()
+    policy.eval()
+    policy.reset()
+    for seed in range(3):
+        assert policy.select_action(make_batch(1, seed=seed)).shape == (1, 4)
+
+
+def test_backbone_lr_group_is_kept():
+    policy = make_policy()
+    groups = policy.get_optim_params()
+    backbone = {id(p) for p in policy.model.backbone.parameters()}
+    assert {id(p) for p in groups[1]["params"]} == backbone
+    caat = {id(p) for p in policy.model.caat.parameters() if p.requires_grad}
+    assert caat <= {id(p) for p in groups[0]["params"]}

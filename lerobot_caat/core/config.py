@@ -1,8 +1,9 @@
 """CAAT configuration fields, shared by every CAAT backbone config as a dataclass mixin.
 
-A backbone config is declared as ``class CAATACTConfig(CAATConfig, ACTConfig)``: the CAAT fields come
-first in the MRO so that :meth:`CAATConfig.image_features` (cameras only) overrides the stock property
-that would treat tactile images as cameras.
+A backbone config is declared as ``class CAATACTConfig(CAATConfig, ACTConfig)``. Tactile keys are moved
+out of ``input_features`` into ``tactile_features`` (:meth:`CAATConfig.split_tactile_features`, run from
+LeRobot's ``set_dataset_feature_metadata`` hook and from ``validate_features``), so the stock
+``image_features`` property, the stock backbone and the stock normaliser see cameras only.
 """
 
 from __future__ import annotations
@@ -157,13 +158,6 @@ class CAATConfig:
     def has_tactile(self) -> bool:
         """True when CAAT's tactile path is active."""
         return self.use_tactile and bool(self.tactile_features)
-
-    @property
-    def image_features(self) -> dict[str, PolicyFeature]:
-        """Camera features only: the stock backbone never sees a tactile image."""
-        if not self.input_features:
-            return {}
-        return {k: ft for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL}
 
     @property
     def tactile_sensor_keys(self) -> list[str]:

@@ -11,7 +11,7 @@ Without tactile sensors the stock modules and code paths run unchanged.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import einops
 import torch
@@ -48,7 +48,7 @@ class Readout:
     # Per-group (B,) scales for fusion="caat".
     scales: list[Tensor] | None = None
     # When set, each layer appends its (B, Lq, Lk) head-averaged attention weights.
-    weights: list[Tensor] | None = field(default=None)
+    weights: list[Tensor] | None = None
 
 
 class CAATACTDecoderLayer(ACTDecoderLayer):
