@@ -143,10 +143,14 @@ def test_fully_masked_group_contributes_exactly_zero():
     )
     assert torch.isfinite(out).all()
     assert torch.count_nonzero(weights[..., 5:]) == 0
+    fast, _ = partitioned_attention(
+        mha, q, k, v, layout, scales, key_padding_mask=kpm, masked_groups=(GROUP_TACTILE,)
+    )
+    torch.testing.assert_close(fast, out, atol=1e-6, rtol=1e-5)
     # identical to the readout over proprio + camera alone
     without = ModalityLayout([(GROUP_PROPRIO, 0, 2), (GROUP_CAMERA, 2, 5)])
     ref, _ = partitioned_attention(mha, q, k[:5], v[:5], without, scales[:2])
-    torch.testing.assert_close(out, ref, atol=0, rtol=0)
+    torch.testing.assert_close(fast, ref, atol=0, rtol=0)
     # and partially masked groups renormalise over their kept keys only
     kpm2 = torch.zeros(2, 7, dtype=torch.bool)
     kpm2[:, 6] = True
@@ -164,7 +168,9 @@ def test_partitioned_attention_gradients_are_finite_with_fully_masked_group():
     kpm = torch.zeros(2, 7, dtype=torch.bool)
     kpm[0, 5:] = True
     scales = group_scales(layout, torch.ones(2), torch.ones(2))
-    out, _ = partitioned_attention(mha, q, k, v, layout, scales, key_padding_mask=kpm)
+    out, _ = partitioned_attention(
+        mha, q, k, v, layout, scales, key_padding_mask=kpm, masked_groups=(GROUP_TACTILE,)
+    )
     out.sum().backward()
     assert torch.isfinite(q.grad).all() and torch.isfinite(mha.in_proj_weight.grad).all()
 

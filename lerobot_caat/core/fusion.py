@@ -2,9 +2,9 @@
 
 The readout (paper Eq. 8-11) lets the action queries attend to each modality group with its own softmax
 and sums the per-group readouts with weights gamma: ``gamma_v(z) r_v + gamma_tau(z) r_tau + r_prop``.
-Because each readout is ``softmax_g(QK_g^T) V_g``, the whole sum is a single attention with block-wise
-softmax weights scaled by gamma; it is computed that way (one score matmul, one value matmul), so its
-cost matches plain attention. The projections are those of an existing ``nn.MultiheadAttention``, so
+Each readout ``softmax_g(Q K_g^T) V_g`` is a fused scaled-dot-product attention over the group's keys, so
+the groups together cost what one attention over all keys costs; the weighted sum goes through the
+attention's output projection once. The projections are those of an existing ``nn.MultiheadAttention``, so
 checkpoints keep the backbone's parameter names.
 """
 
@@ -102,6 +102,7 @@ def partitioned_attention(
     scales: list[Tensor],
     key_padding_mask: Tensor | None = None,
     need_weights: bool = False,
+    masked_groups: tuple[int, ...] | None = None,
 ) -> tuple[Tensor, Tensor | None]:
     """Modality-partitioned multi-head attention with ``attn``'s projections.
 
@@ -111,6 +112,9 @@ def partitioned_attention(
         layout: contiguous key ranges per modality group.
         scales: per-group (B,) weights, in ``layout.groups`` order.
         key_padding_mask: (B, Lk) True where a key must be ignored (masked tactile tokens).
+        need_weights: also return the head-averaged weights (slower explicit path; for visualisation).
+        masked_groups: the groups ``key_padding_mask`` can mask (None: all). Other groups skip the mask,
+            which keeps them on the fused attention kernels.
     Returns:
         output (Lq, B, D) and, if ``need_weights``, head-averaged weights (B, Lq, Lk) (each group's block
         is its softmax times its scale; a group with every key masked has all-zero weights).
@@ -120,25 +124,39 @@ def partitioned_attention(
     head_dim = dim // heads
     w_q, w_k, w_v = attn.in_proj_weight.chunk(3)
     b_q, b_k, b_v = attn.in_proj_bias.chunk(3) if attn.in_proj_bias is not None else (None, None, None)
-    q = F.linear(query, w_q, b_q).reshape(lq, bsz * heads, head_dim).transpose(0, 1)
-    k = F.linear(key, w_k, b_k).reshape(-1, bsz * heads, head_dim).transpose(0, 1)
-    v = F.linear(value, w_v, b_v).reshape(-1, bsz * heads, head_dim).transpose(0, 1)
-    scores = torch.bmm(q * (head_dim**-0.5), k.transpose(1, 2)).reshape(bsz, heads, lq, -1)
+    # (B, heads, L, head_dim)
+    q = F.linear(query, w_q, b_q).reshape(lq, bsz, heads, head_dim).permute(1, 2, 0, 3)
+    k = F.linear(key, w_k, b_k).reshape(-1, bsz, heads, head_dim).permute(1, 2, 0, 3)
+    v = F.linear(value, w_v, b_v).reshape(-1, bsz, heads, head_dim).permute(1, 2, 0, 3)
+    dropout = attn.dropout if attn.training else 0.0
+    out = 0.0
     blocks = []
-    for (_, start, stop), scale in zip(layout.groups, scales, strict=True):
-        block_scores = scores[..., start:stop]
-        scale = scale.to(scores.dtype)
-        if key_padding_mask is not None:
+    for (group, start, stop), scale in zip(layout.groups, scales, strict=True):
+        scale = scale.to(q.dtype)
+        allowed = None
+        if key_padding_mask is not None and (masked_groups is None or group in masked_groups):
             ignored = key_padding_mask[:, start:stop]
-            # A fully masked group contributes exactly 0 (and no NaN from a softmax over nothing).
-            scale = scale * (~ignored).any(dim=-1).to(scores.dtype)
-            block_scores = block_scores.masked_fill(
-                ignored[:, None, None, :] & (~ignored).any(-1)[:, None, None, None], float("-inf")
+            any_kept = (~ignored).any(dim=-1)
+            # A fully masked group contributes exactly 0: it attends everywhere (no NaN from a softmax
+            # over nothing) and its scale is zeroed.
+            scale = scale * any_kept.to(q.dtype)
+            allowed = (~ignored | ~any_kept[:, None])[:, None, None, :]
+        if need_weights:
+            scores = (q * head_dim**-0.5) @ k[:, :, start:stop].transpose(-1, -2)
+            if allowed is not None:
+                scores = scores.masked_fill(~allowed, float("-inf"))
+            block = torch.softmax(scores, dim=-1) * scale[:, None, None, None]
+            blocks.append(block)
+            readout = F.dropout(block, p=dropout, training=attn.training) @ v[:, :, start:stop]
+        else:
+            # r_g = softmax_g(Q K_g^T) V_g on the fused kernel, then scaled: one attention per group.
+            readout = (
+                F.scaled_dot_product_attention(
+                    q, k[:, :, start:stop], v[:, :, start:stop], attn_mask=allowed, dropout_p=dropout
+                )
+                * scale[:, None, None, None]
             )
-        blocks.append(torch.softmax(block_scores, dim=-1) * scale[:, None, None, None])
-    weights = torch.cat(blocks, dim=-1)
-    dropped = F.dropout(weights, p=attn.dropout, training=attn.training)
-    out = torch.bmm(dropped.reshape(bsz * heads, lq, -1), v)
-    out = out.transpose(0, 1).reshape(lq, bsz, dim)
+        out = out + readout
+    out = out.permute(2, 0, 1, 3).reshape(lq, bsz, dim)
     out = F.linear(out, attn.out_proj.weight, attn.out_proj.bias)
-    return out, (weights.mean(dim=1) if need_weights else None)
+    return out, (torch.cat(blocks, dim=-1).mean(dim=1) if need_weights else None)

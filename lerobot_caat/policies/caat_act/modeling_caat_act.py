@@ -87,6 +87,7 @@ class CAATACTDecoderLayer(ACTDecoderLayer):
                 readout.scales,
                 key_padding_mask=readout.key_padding_mask,
                 need_weights=record,
+                masked_groups=(GROUP_TACTILE,),
             )
         else:
             mask = None if readout is None else readout.key_padding_mask
