@@ -35,7 +35,7 @@ def test_presets_parse_as_lerobot_train_configs(preset):
     raw = json.loads((ROOT / "configs" / preset).read_text())
     assert cfg.policy.type == raw["policy"]["type"]
     for key, value in raw["policy"].items():
-        if key != "type":
+        if key not in ("type", "device"):  # device falls back to what the machine has
             got = getattr(cfg.policy, key)
             assert (list(got) if isinstance(got, tuple) else got) == value, key
 

@@ -1,0 +1,567 @@
+"""CAAT on LeRobot's Diffusion Policy, with a transformer denoiser over observation tokens.
+
+What is LeRobot's and what is new:
+- :class:`CAATDiffusionModel` subclasses ``DiffusionModel`` and reuses, unchanged, its noise scheduler
+  factory, ``compute_loss`` (noising, epsilon/sample target, padding mask), ``conditional_sample`` (the
+  denoising loop) and ``generate_actions``. Those methods only pass ``global_cond`` from
+  ``_prepare_global_conditioning`` to ``self.unet``; here ``_prepare_global_conditioning`` returns an
+  :class:`ObservationContext` (observation tokens) and ``self.unet`` is the :class:`TransformerDenoiser`.
+- :class:`CAATDiffusionPolicy` subclasses ``DiffusionPolicy`` and reuses ``select_action`` and the
+  observation queues; tactile keys (and their references) get queues of their own.
+
+The denoiser's sequence is ``[observation tokens | time token, noisy action tokens]``. Observation tokens,
+per observation step (``n_obs_steps``): a state token (and an environment-state token), camera feature-map
+tokens, and masked tactile tokens (from the shared :class:`CAATModule`). Each of ``n_layers`` pre-norm
+blocks runs joint self-attention; masked tactile tokens are never keys. A final readout block lets the
+action tokens read the contextualised observation with CAAT's modality-partitioned attention (paper
+Eq. 8-11: ``gamma_v(z) r_v + gamma_tau(z) r_tau + r_prop``, the time token counted as conditioning in the
+proprio group), or with plain attention for ``fusion="concat"``/``"gate"``, then a linear head predicts
+the noise (or sample).
+
+Caching (``obs_attends_to_actions=False``, the default): observation tokens attend only to observation
+tokens, so their states in every layer are independent of the noise level and the noisy actions. They
+are computed once per action chunk (at the first denoising step) and reused by every later step, which
+then only runs the ``1 + horizon`` time/action tokens. Training uses the same attention pattern, so the
+cache is exact. With ``obs_attends_to_actions=True`` the attention is fully bidirectional and everything
+is recomputed at every denoising step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import einops
+import torch
+import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.diffusion.modeling_diffusion import (
+    DiffusionModel,
+    DiffusionPolicy,
+    DiffusionRgbEncoder,
+    DiffusionSinusoidalPosEmb,
+    _make_noise_scheduler,
+)
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+from lerobot.utils.import_utils import require_package
+from torch import Tensor, nn
+
+from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE, reference_key
+from lerobot_caat.core.fusion import ModalityLayout, group_scales, partitioned_attention
+from lerobot_caat.core.policy_mixin import CAATPolicyMixin, TactileInputs
+from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens, sincos_2d
+from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig
+
+# Private batch keys through which the policy hands CAAT inputs to the model.
+CAAT_INPUTS = "caat.inputs"
+CAAT_RECORD = "caat.record"
+
+
+@dataclass
+class ObservationContext:
+    """Observation tokens of one batch: the ``global_cond`` the stock sampling loop hands the denoiser."""
+
+    # (B, Lp, D) observation tokens (positions added), ordered [proprio | camera | tactile].
+    tokens: Tensor
+    # Number of proprio tokens (state, env state; all observation steps) at the front of `tokens`.
+    n_proprio: int
+    # Number of camera tokens after them (the rest are tactile tokens).
+    n_camera: int
+    # (B, Lp) True for tokens that are not keys (masked tactile tokens), or None.
+    key_padding_mask: Tensor | None
+    # Per-group (B,) readout scales for fusion="caat" (proprio, camera, tactile), else None.
+    scales: list[Tensor] | None
+    # Per-layer normalised observation states (the keys/values of that layer), filled lazily and reused
+    # across the denoising steps of one chunk; the last entry is the final observation state.
+    layer_states: list[Tensor] | None = None
+    # When set, the readout writes its weights (last denoising step) and layout here.
+    record: dict | None = field(default=None)
+
+
+def compact_kept_tokens(tokens: Tensor, keep: Tensor) -> tuple[Tensor, Tensor]:
+    """Move each sample's kept tokens to the front and cut the batch to its largest kept count.
+
+    Args:
+        tokens: (B, L, D); keep: (B, L) bool.
+    Returns:
+        (B, K, D) tokens and (B, K) keep, K = the largest kept count (0 when nothing is kept: the tactile
+        group is then empty and contributes nothing); order among kept tokens is preserved (positions were
+        added before, so nothing is lost).
+    """
+    counts = keep.sum(dim=1)
+    width = int(counts.max())
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :width]
+    tokens = tokens.gather(1, order.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
+    keep = torch.arange(width, device=keep.device).unsqueeze(0) < counts.unsqueeze(1)
+    return tokens, keep
+
+
+class CameraTokenEncoder(DiffusionRgbEncoder):
+    """Stock Diffusion camera encoder (resize, crop, ResNet, GroupNorm option) giving feature-map tokens.
+
+    The spatial-softmax head of the stock encoder is replaced by a 1x1 projection of the ResNet feature
+    map to ``dim_model``; each feature-map cell becomes one token with a fixed 2-D sine/cosine position.
+    """
+
+    def __init__(self, config: CAATDiffusionConfig):
+        super().__init__(config)
+        channels, rows, cols = self.pool._in_c, self.pool._in_h, self.pool._in_w
+        del self.pool, self.out, self.relu
+        self.proj = nn.Conv2d(channels, config.dim_model, kernel_size=1)
+        self.register_buffer("grid_pos", sincos_2d(rows, cols, config.dim_model), persistent=False)
+
+    @property
+    def num_tokens(self) -> int:
+        return self.grid_pos.shape[0]
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, C, H, W) image in [0, 1] (normalised) -> (B, rows*cols, D) tokens with positions."""
+        if self.resize is not None:
+            x = self.resize(x)
+        if self.do_crop:
+            x = self.maybe_random_crop(x) if self.training else self.center_crop(x)
+        features = self.proj(self.backbone(x))
+        return features.flatten(2).transpose(1, 2) + self.grid_pos.to(features.dtype)
+
+
+class DenoiserLayer(nn.Module):
+    """Pre-norm transformer block run as observation (prefix) and time/action (suffix) streams."""
+
+    def __init__(self, config: CAATDiffusionConfig):
+        super().__init__()
+        dim = config.dim_model
+        self.self_attn = nn.MultiheadAttention(dim, config.n_heads, dropout=config.dropout, batch_first=True)
+        self.norm1 = nn.LayerNorm(dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.linear1 = nn.Linear(dim, config.dim_feedforward)
+        self.linear2 = nn.Linear(config.dim_feedforward, dim)
+        self.dropout = nn.Dropout(config.dropout)
+        self.dropout1 = nn.Dropout(config.dropout)
+        self.dropout2 = nn.Dropout(config.dropout)
+        self.activation = F.gelu if config.feedforward_activation == "gelu" else F.relu
+
+    def _attend(self, x: Tensor, normed: Tensor, keys: Tensor, key_padding_mask: Tensor | None) -> Tensor:
+        out = self.self_attn(normed, keys, keys, key_padding_mask=key_padding_mask, need_weights=False)[0]
+        x = x + self.dropout1(out)
+        return x + self.dropout2(self.linear2(self.dropout(self.activation(self.linear1(self.norm2(x))))))
+
+    def forward_prefix(self, prefix: Tensor, key_padding_mask: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Observation tokens attend to observation tokens. Returns (this layer's keys, next prefix)."""
+        normed = self.norm1(prefix)
+        return normed, self._attend(prefix, normed, normed, key_padding_mask)
+
+    def forward_suffix(self, suffix: Tensor, prefix_keys: Tensor, key_padding_mask: Tensor | None) -> Tensor:
+        """Time/action tokens attend to [observation keys of this layer, time/action tokens]."""
+        normed = self.norm1(suffix)
+        keys = torch.cat([prefix_keys, normed], dim=1)
+        return self._attend(suffix, normed, keys, key_padding_mask)
+
+    def forward_joint(self, x: Tensor, key_padding_mask: Tensor | None) -> Tensor:
+        """Full bidirectional attention over the whole sequence."""
+        normed = self.norm1(x)
+        return self._attend(x, normed, normed, key_padding_mask)
+
+
+class ReadoutBlock(nn.Module):
+    """Action tokens read the observation: CAAT partitioned readout or plain attention, then a feed-forward."""
+
+    def __init__(self, config: CAATDiffusionConfig):
+        super().__init__()
+        dim = config.dim_model
+        # Sequence-first, as `partitioned_attention` expects.
+        self.multihead_attn = nn.MultiheadAttention(dim, config.n_heads, dropout=config.dropout)
+        self.norm1 = nn.LayerNorm(dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.linear1 = nn.Linear(dim, config.dim_feedforward)
+        self.linear2 = nn.Linear(config.dim_feedforward, dim)
+        self.dropout = nn.Dropout(config.dropout)
+        self.dropout1 = nn.Dropout(config.dropout)
+        self.dropout2 = nn.Dropout(config.dropout)
+        self.activation = F.gelu if config.feedforward_activation == "gelu" else F.relu
+
+    def forward(
+        self,
+        actions: Tensor,
+        memory: Tensor,
+        layout: ModalityLayout,
+        scales: list[Tensor] | None,
+        key_padding_mask: Tensor | None,
+        need_weights: bool = False,
+    ) -> tuple[Tensor, Tensor | None]:
+        query = self.norm1(actions).transpose(0, 1)
+        memory = memory.transpose(0, 1)
+        if scales is not None:
+            out, weights = partitioned_attention(
+                self.multihead_attn,
+                query,
+                memory,
+                memory,
+                layout,
+                scales,
+                key_padding_mask,
+                need_weights,
+                masked_groups=(GROUP_TACTILE,),  # only tactile keys are ever masked
+            )
+        else:
+            out, weights = self.multihead_attn(
+                query, memory, memory, key_padding_mask=key_padding_mask, need_weights=need_weights
+            )
+        x = actions + self.dropout1(out.transpose(0, 1))
+        x = x + self.dropout2(self.linear2(self.dropout(self.activation(self.linear1(self.norm2(x))))))
+        return x, weights
+
+
+class TransformerDenoiser(nn.Module):
+    """``(noisy actions (B, H, A), timesteps (B,), ObservationContext) -> (B, H, A)``, the UNet's interface."""
+
+    def __init__(self, config: CAATDiffusionConfig):
+        super().__init__()
+        self.config = config
+        dim = config.dim_model
+        action_dim = config.action_feature.shape[0]
+        self.time_embed = nn.Sequential(
+            DiffusionSinusoidalPosEmb(config.diffusion_step_embed_dim),
+            nn.Linear(config.diffusion_step_embed_dim, dim * 4),
+            nn.Mish(),
+            nn.Linear(dim * 4, dim),
+        )
+        self.action_in = nn.Linear(action_dim, dim)
+        # Learned positions of [time token, horizon action tokens].
+        self.suffix_pos = nn.Parameter(torch.zeros(1, 1 + config.horizon, dim))
+        nn.init.normal_(self.suffix_pos, std=0.02)
+        self.layers = nn.ModuleList([DenoiserLayer(config) for _ in range(config.n_layers)])
+        self.norm_memory = nn.LayerNorm(dim)
+        self.norm_suffix = nn.LayerNorm(dim)
+        self.readout = ReadoutBlock(config)
+        self.norm_out = nn.LayerNorm(dim)
+        self.head = nn.Linear(dim, action_dim)
+
+    def observation_states(self, ctx: ObservationContext) -> list[Tensor]:
+        """Per-layer normalised observation keys plus the final observation state (cached on ``ctx``)."""
+        if ctx.layer_states is not None and self.config.cache_observation_tokens:
+            return ctx.layer_states
+        states, prefix = [], ctx.tokens
+        for layer in self.layers:
+            keys, prefix = layer.forward_prefix(prefix, ctx.key_padding_mask)
+            states.append(keys)
+        states.append(self.norm_memory(prefix))
+        ctx.layer_states = states
+        return states
+
+    def forward(self, sample: Tensor, timestep: Tensor, global_cond: ObservationContext) -> Tensor:
+        ctx = global_cond
+        batch_size, n_tokens = ctx.tokens.shape[0], ctx.tokens.shape[1]
+        time = self.time_embed(timestep.to(sample.dtype)).unsqueeze(1)
+        suffix = torch.cat([time, self.action_in(sample)], dim=1) + self.suffix_pos
+        mask = ctx.key_padding_mask
+        full_mask = None
+        if mask is not None:
+            visible = torch.zeros(batch_size, suffix.shape[1], dtype=torch.bool, device=mask.device)
+            full_mask = torch.cat([mask, visible], dim=1)
+        if self.config.obs_attends_to_actions:
+            x = torch.cat([ctx.tokens, suffix], dim=1)
+            for layer in self.layers:
+                x = layer.forward_joint(x, full_mask)
+            memory, suffix = self.norm_memory(x[:, :n_tokens]), x[:, n_tokens:]
+        else:
+            states = self.observation_states(ctx)
+            for layer, keys in zip(self.layers, states[:-1], strict=True):
+                suffix = layer.forward_suffix(suffix, keys, full_mask)
+            memory = states[-1]
+        suffix = self.norm_suffix(suffix)
+        time, actions = suffix[:, :1], suffix[:, 1:]
+
+        # Readout keys: [proprio tokens, time token | camera tokens | tactile tokens].
+        n_prop, n_cam = ctx.n_proprio, ctx.n_camera
+        keys = torch.cat([memory[:, :n_prop], time, memory[:, n_prop:]], dim=1)
+        groups = [
+            (GROUP_PROPRIO, 0, n_prop + 1),
+            (GROUP_CAMERA, n_prop + 1, n_prop + 1 + n_cam),
+            (GROUP_TACTILE, n_prop + 1 + n_cam, keys.shape[1]),
+        ]
+        # An empty group (no camera, or no tactile token kept after dropping) reads nothing: leave it out.
+        present = [i for i, (_, start, stop) in enumerate(groups) if stop > start]
+        layout = ModalityLayout([groups[i] for i in present])
+        scales = None if ctx.scales is None else [ctx.scales[i] for i in present]
+        readout_mask = None
+        if mask is not None:
+            readout_mask = torch.cat([mask[:, :n_prop], mask[:, :1] & False, mask[:, n_prop:]], dim=1)
+        record = ctx.record is not None
+        out, weights = self.readout(actions, keys, layout, scales, readout_mask, need_weights=record)
+        if record:
+            ctx.record.update(weights=[weights.detach()], layout=layout)
+        return self.head(self.norm_out(out))
+
+
+class CAATDiffusionModel(DiffusionModel):
+    """``DiffusionModel`` whose conditioning is a set of observation tokens and whose denoiser is a transformer."""
+
+    def __init__(self, config: CAATDiffusionConfig):
+        # DiffusionModel.__init__ builds the UNet and flat-vector encoders: build our modules instead, and
+        # the stock noise scheduler exactly as DiffusionModel does.
+        nn.Module.__init__(self)
+        self.config = config
+        dim = config.dim_model
+        n_obs = config.n_obs_steps
+        self.state_proj = nn.Linear(config.robot_state_feature.shape[0], dim)
+        n_proprio_kinds = 1
+        if config.env_state_feature:
+            self.env_state_proj = nn.Linear(config.env_state_feature.shape[0], dim)
+            n_proprio_kinds += 1
+        self.proprio_embed = nn.Embedding(n_proprio_kinds, dim)
+        if config.image_features:
+            num_cameras = len(config.image_features)
+            if config.use_separate_rgb_encoder_per_camera:
+                self.rgb_encoder = nn.ModuleList([CameraTokenEncoder(config) for _ in range(num_cameras)])
+            else:
+                self.rgb_encoder = CameraTokenEncoder(config)
+            self.camera_embed = nn.Embedding(num_cameras, dim)
+        self.obs_step_embed = nn.Embedding(n_obs, dim)
+        self.denoiser = TransformerDenoiser(config)
+        self.tactile_tokens: TactileTokens | None = None
+        if config.has_tactile:
+            self.caat = CAATModule(config, dim)
+        self.noise_scheduler = _make_noise_scheduler(config.noise_scheduler_type, **self._scheduler_kwargs())
+        self._sampling_schedulers: dict[str, object] = {config.noise_scheduler_type: self.noise_scheduler}
+        self.num_inference_steps = config.num_inference_steps or config.num_train_timesteps
+        if config.compile_model:
+            self.denoiser = torch.compile(self.denoiser, mode=config.compile_mode)
+
+    @property
+    def unet(self) -> TransformerDenoiser:
+        """The stock loss and sampling loop call ``self.unet(sample, t, global_cond=...)``."""
+        return self.denoiser
+
+    def _scheduler_kwargs(self) -> dict:
+        c = self.config
+        return {
+            "num_train_timesteps": c.num_train_timesteps,
+            "beta_start": c.beta_start,
+            "beta_end": c.beta_end,
+            "beta_schedule": c.beta_schedule,
+            "clip_sample": c.clip_sample,
+            "clip_sample_range": c.clip_sample_range,
+            "prediction_type": c.prediction_type,
+        }
+
+    @contextlib.contextmanager
+    def _inference_scheduler(self) -> Iterator[None]:
+        """Sample with ``inference_scheduler_type`` / ``num_inference_steps`` as set now (no retraining)."""
+        name = self.config.inference_scheduler_type or self.config.noise_scheduler_type
+        if name not in self._sampling_schedulers:
+            self._sampling_schedulers[name] = _make_noise_scheduler(name, **self._scheduler_kwargs())
+        steps = self.config.num_inference_steps or self.config.num_train_timesteps
+        if not 1 <= steps <= self.config.num_train_timesteps:
+            raise ValueError(
+                f"`num_inference_steps` must be in [1, {self.config.num_train_timesteps}], got {steps}."
+            )
+        training_scheduler = self.noise_scheduler
+        self.noise_scheduler, self.num_inference_steps = self._sampling_schedulers[name], steps
+        try:
+            yield
+        finally:
+            self.noise_scheduler = training_scheduler
+
+    def generate_actions(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        with self._inference_scheduler():
+            return super().generate_actions(batch, noise=noise)
+
+    # ----------------------------------------------------------------------------------------------
+    # Observation tokens (computed once per batch / action chunk)
+    # ----------------------------------------------------------------------------------------------
+    def _prepare_global_conditioning(self, batch: dict[str, Tensor]) -> ObservationContext:
+        config = self.config
+        state = batch[OBS_STATE]
+        batch_size, n_obs = state.shape[:2]
+        step = self.obs_step_embed.weight  # (T, D)
+
+        # Proprio group: state (and env state) token per observation step.
+        proprio = [self.state_proj(state) + self.proprio_embed.weight[0] + step]
+        if config.env_state_feature:
+            proprio.append(self.env_state_proj(batch[OBS_ENV_STATE]) + self.proprio_embed.weight[1] + step)
+        proprio = torch.cat(proprio, dim=1)
+
+        # Camera group: ResNet feature-map tokens per camera and observation step.
+        cameras = proprio[:, :0]
+        if config.image_features:
+            images = batch[OBS_IMAGES]  # (B, T, Ncam, C, H, W)
+            if config.use_separate_rgb_encoder_per_camera:
+                per_camera = einops.rearrange(images, "b s n ... -> n (b s) ...")
+                feats = torch.stack(
+                    [enc(x) for enc, x in zip(self.rgb_encoder, per_camera, strict=True)], dim=1
+                )
+            else:
+                flat = self.rgb_encoder(einops.rearrange(images, "b s n ... -> (b s n) ..."))
+                feats = einops.rearrange(flat, "(bs n) l d -> bs n l d", n=images.shape[2])
+            feats = einops.rearrange(feats, "(b s) n l d -> b s n l d", b=batch_size, s=n_obs)
+            feats = feats + self.camera_embed.weight[None, None, :, None] + step[None, :, None, None]
+            cameras = feats.flatten(1, 3)
+
+        # Tactile group: masked tactile tokens per sensor and observation step.
+        tactile, key_padding_mask, scales = proprio[:, :0], None, None
+        if config.has_tactile:
+            tokens = self._tactile_tokens(batch[CAAT_INPUTS], batch_size, n_obs)
+            tactile = tokens.tokens.reshape(batch_size, -1, config.dim_model)
+            positions = tokens.pos.unsqueeze(0) + step.unsqueeze(1)  # (T, S*N, D)
+            tactile = tactile + positions.reshape(1, -1, config.dim_model).to(tactile.dtype)
+            if config.fusion == "gate":
+                alpha, one_minus_alpha = self.caat.gate()
+                cameras, tactile = cameras * alpha, tactile * one_minus_alpha
+            if config.tactile_masking:
+                keep = tokens.keep.reshape(batch_size, -1)
+                if config.drop_masked_tactile_tokens:
+                    tactile, keep = compact_kept_tokens(tactile, keep)
+                visible = torch.zeros(
+                    batch_size, proprio.shape[1] + cameras.shape[1], dtype=torch.bool, device=tactile.device
+                )
+                key_padding_mask = torch.cat([visible, ~keep], dim=1)
+                if not bool(key_padding_mask.any()):
+                    # E.g. batch 1 after dropping masked tokens: no mask keeps the attention fast paths.
+                    key_padding_mask = None
+            if config.fusion == "caat":
+                # z of the current (last) observation step switches the gammas.
+                contact = tokens.contact.reshape(batch_size, n_obs)[:, -1]
+                gamma_v, gamma_tau = self.caat.scaling(contact)
+                layout = ModalityLayout([(GROUP_PROPRIO, 0, 1), (GROUP_CAMERA, 1, 2), (GROUP_TACTILE, 2, 3)])
+                scales = group_scales(layout, gamma_v, gamma_tau)
+        record = batch.get(CAAT_RECORD)
+        if record is not None and self.tactile_tokens is not None:
+            t = self.tactile_tokens
+            record.update(
+                keep=t.keep.detach(),
+                similarity=t.similarity.detach(),
+                contact=t.contact.detach(),
+                contact_prob=torch.sigmoid(t.contact_logits).detach(),
+                gammas=None if scales is None else [s.detach() for s in scales],
+            )
+        return ObservationContext(
+            tokens=torch.cat([proprio, cameras, tactile], dim=1),
+            n_proprio=proprio.shape[1],
+            n_camera=cameras.shape[1],
+            key_padding_mask=key_padding_mask,
+            scales=scales,
+            record=record,
+        )
+
+    def _tactile_tokens(self, inputs: TactileInputs, batch_size: int, n_obs: int) -> TactileTokens:
+        """Tokenize (B, T, S, C, H, W) frames step by step (B*T samples); keep the tokens for the policy."""
+        tactile, reference = inputs.tactile, inputs.reference
+        if tactile.ndim == 5:  # (B, S, C, H, W) with n_obs_steps == 1
+            tactile, reference = tactile.unsqueeze(1), reference.unsqueeze(1)
+        if tactile.shape[:2] != (batch_size, n_obs):
+            raise ValueError(
+                f"tactile frames have shape {tuple(tactile.shape)}; expected (batch={batch_size}, "
+                f"n_obs_steps={n_obs}, sensors, C, H, W)."
+            )
+        labels = inputs.labels
+        if labels is not None:
+            labels = labels.reshape(batch_size * n_obs, -1)
+        tokens = self.caat.tokenize(
+            tactile.flatten(0, 1),
+            reference.expand_as(tactile).flatten(0, 1),
+            inputs.reference_features,
+            labels,
+        )
+        self.tactile_tokens = tokens
+        return tokens
+
+
+class CAATDiffusionPolicy(CAATPolicyMixin, DiffusionPolicy):
+    """Diffusion Policy with a transformer denoiser and CAAT (``--policy.type=caat_diffusion``)."""
+
+    config_class = CAATDiffusionConfig
+    name = "caat_diffusion"
+
+    def __init__(self, config: CAATDiffusionConfig, **kwargs):
+        # DiffusionPolicy.__init__ hard-codes `DiffusionModel(config)`; build CAATDiffusionModel instead.
+        require_package("diffusers", extra="diffusion")
+        PreTrainedPolicy.__init__(self, config)
+        config.validate_features()
+        self.config = config
+        self._queues = None
+        self.diffusion = CAATDiffusionModel(config)
+        self._init_caat_state()
+        self.reset()
+
+    @property
+    def model(self) -> CAATDiffusionModel:
+        """The module owning ``caat`` (the mixin's name for it)."""
+        return self.diffusion
+
+    def _tactile_queue_keys(self) -> list[str]:
+        keys = list(self.config.tactile_sensor_keys)
+        if self.config.reference_mode != "first_frame":
+            keys += [reference_key(k) for k in self.config.tactile_sensor_keys]
+        return keys
+
+    def reset(self):
+        """Clear the queues (stock ones plus one per tactile/reference key) and the episode's reference."""
+        super().reset()
+        for key in self._tactile_queue_keys():
+            self._queues[key] = deque(maxlen=self.config.n_obs_steps)
+        self.reset_tactile_reference()
+
+    def _gather(self, batch: dict[str, Tensor]) -> tuple[dict, TactileInputs]:
+        batch = dict(batch)
+        inputs = self.gather_tactile(batch)
+        if inputs.from_episode and inputs.tactile.ndim == 6:
+            # The capture after reset() holds the queue's first fill (copies of the first observation);
+            # its oldest step is the episode's first frame: every observation step uses it.
+            inputs.reference = inputs.reference[:, :1].expand_as(inputs.tactile)
+        batch[CAAT_INPUTS] = inputs
+        if self.record_attention:
+            batch[CAAT_RECORD] = self.last_attention
+        return batch, inputs
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """Action chunk (B, n_action_steps, A) from the queues (online) or from a batch with history (offline)."""
+        if not self.config.has_tactile:
+            return super().predict_action_chunk(batch, noise=noise)
+        queues_populated = any(len(q) > 0 for q in self._queues.values())
+        if queues_populated:
+            batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in batch if k in self._queues}
+        else:
+            batch = dict(batch)
+            for key in [*self.config.image_features, *self._tactile_queue_keys()]:
+                if key in batch and batch[key].ndim == 4:
+                    batch[key] = batch[key].unsqueeze(1)
+            if self.config.image_features:
+                batch[OBS_IMAGES] = torch.stack([batch[k] for k in self.config.image_features], dim=-4)
+        batch, inputs = self._gather(batch)
+        actions = self.diffusion.generate_actions(batch, noise=noise)
+        self.remember_reference_features(inputs, self.diffusion.tactile_tokens)
+        self.diffusion.tactile_tokens = None
+        return actions
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """Diffusion loss (stock ``compute_loss``) plus the weighted contact BCE; metrics for the log."""
+        if reduction != "mean":
+            raise NotImplementedError(f"caat_diffusion supports reduction='mean' only, got {reduction!r}.")
+        if not self.config.has_tactile:
+            loss, _ = super().forward(batch)
+            return loss, {}
+        if self.config.n_obs_steps == 1:
+            batch = dict(batch)
+            for key in self.config.tactile_sensor_keys:
+                if batch[key].ndim == 4:
+                    batch[key] = batch[key].unsqueeze(1)
+        batch, inputs = self._gather(batch)
+        loss, _ = super().forward(batch)
+        tokens, self.diffusion.tactile_tokens = self.diffusion.tactile_tokens, None
+        labels = inputs.labels
+        if labels is not None:
+            labels = labels.reshape(tokens.contact_logits.shape[0], -1)
+        contact_loss, metrics = self.contact_loss(tokens, labels)
+        metrics["diffusion_loss"] = loss.item()
+        if contact_loss is not None and self.config.contact_loss_weight > 0:
+            loss = loss + self.config.contact_loss_weight * contact_loss
+        return loss, metrics
+
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """Stock ``select_action`` (queues, chunking); tactile keys are queued like the cameras."""
+        if ACTION in batch:
+            batch = dict(batch)
+        return super().select_action(batch, noise=noise)

@@ -1,0 +1,597 @@
+"""``caat_diffusion``: the real ``lerobot-train`` CLI per fusion mode, resume, loading, inference, bad inputs.
+
+Everything runs on a tiny LeRobotDataset v3 written here (camera 32x32, two 16x16 tactile streams,
+6-D state, 4-D action, per-sensor contact labels) with a tiny denoiser, one torch thread per process.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+import lerobot_caat  # noqa: E402, F401  (registers caat_diffusion before any config is parsed)
+from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig  # noqa: E402
+from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import (  # noqa: E402
+    CAATDiffusionPolicy,
+    TransformerDenoiser,
+)
+
+# Two threads on two shared cores oversubscribe badly (40x slower denoising steps measured).
+torch.set_num_threads(1)
+
+BIN = Path(sys.executable).parent
+REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ID = "local/caat_diffusion_tiny"
+CAMERA = "observation.images.front"
+TACTILE = ["observation.images.tactile_left", "observation.images.tactile_right"]
+CAM, TAC, STATE_DIM, ACTION_DIM = 32, 16, 6, 4
+
+TINY_ARGS = {
+    "dim_model": 32,
+    "n_heads": 2,
+    "dim_feedforward": 64,
+    "n_layers": 2,
+    "horizon": 10,
+    "n_action_steps": 8,
+    "n_obs_steps": 2,
+    "num_train_timesteps": 20,
+    "pretrained_backbone_weights": None,
+    "use_group_norm": True,
+    "tactile_image_size": (16, 16),
+    "tactile_patch_size": 4,
+    "tactile_encoder_dim": 16,
+    "contact_detector_channels": 4,
+    "device": "cpu",
+    "push_to_hub": False,
+}
+
+
+def cli_args(overrides: dict | None = None) -> list[str]:
+    args = {**TINY_ARGS, **(overrides or {})}
+    out = []
+    for key, value in args.items():
+        if value is None:
+            value = "null"
+        elif isinstance(value, bool):
+            value = str(value).lower()
+        elif isinstance(value, tuple):
+            value = "[" + ",".join(str(v) for v in value) + "]"
+        out.append(f"--policy.{key}={value}")
+    return out
+
+
+def run_cli(name: str, *args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [str(BIN / name), *args], capture_output=True, text=True, timeout=timeout, env=env, check=False
+    )
+    if proc.returncode != 0:
+        raise AssertionError(
+            f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+        )
+    return proc
+
+
+def tactile_frame(rng: np.random.Generator, contact: bool) -> np.ndarray:
+    """Constant gel background plus noise, and a bright blob while in contact."""
+    frame = np.full((TAC, TAC, 3), (90, 120, 160), dtype=np.float32) + rng.normal(0, 2, (TAC, TAC, 3))
+    if contact:
+        cy, cx = rng.integers(TAC // 4, 3 * TAC // 4, size=2)
+        yy, xx = np.mgrid[:TAC, :TAC]
+        frame += 120 * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * (TAC / 6) ** 2))[..., None]
+    return np.clip(frame, 0, 255).astype(np.uint8)
+
+
+def write_dataset(root: Path, episodes: int = 3, frames: int = 12, seed: int = 0) -> Path:
+    """A real LeRobotDataset v3 (image storage): contact starts halfway through each episode."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    image = {"dtype": "image", "names": ["height", "width", "channels"]}
+    features = {
+        CAMERA: {**image, "shape": (CAM, CAM, 3)},
+        **{k: {**image, "shape": (TAC, TAC, 3)} for k in TACTILE},
+        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
+        "observation.contact": {"dtype": "float32", "shape": (2,), "names": ["left", "right"]},
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
+    }
+    ds = LeRobotDataset.create(REPO_ID, fps=10, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(seed)
+    for _ in range(episodes):
+        for t in range(frames):
+            left, right = t >= frames // 2, t >= frames // 2 and t % 2 == 0
+            ds.add_frame(
+                {
+                    CAMERA: rng.integers(0, 255, (CAM, CAM, 3), dtype=np.uint8),
+                    TACTILE[0]: tactile_frame(rng, left),
+                    TACTILE[1]: tactile_frame(rng, right),
+                    "observation.state": rng.normal(size=STATE_DIM).astype(np.float32),
+                    "observation.contact": np.array([left, right], dtype=np.float32),
+                    "action": rng.normal(size=ACTION_DIM).astype(np.float32),
+                    "task": "lift the bottle",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def raw_observation(seed: int = 0, contact: bool = False) -> dict[str, torch.Tensor]:
+    """One unbatched observation as an env gives it after LeRobot's preprocess_observation."""
+    rng = np.random.default_rng(seed)
+    obs = {
+        CAMERA: torch.rand(3, CAM, CAM, generator=torch.Generator().manual_seed(seed)),
+        "observation.state": torch.from_numpy(rng.normal(size=STATE_DIM).astype(np.float32)),
+    }
+    for key in TACTILE:
+        obs[key] = torch.from_numpy(tactile_frame(rng, contact)).permute(2, 0, 1).float() / 255.0
+    return obs
+
+
+def tiny_config(**overrides) -> CAATDiffusionConfig:
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    visual = FeatureType.VISUAL
+    kwargs = {**TINY_ARGS, **overrides}
+    return CAATDiffusionConfig(
+        input_features={
+            CAMERA: PolicyFeature(visual, (3, CAM, CAM)),
+            **{k: PolicyFeature(visual, (3, TAC, TAC)) for k in TACTILE},
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+            "observation.contact": PolicyFeature(FeatureType.STATE, (2,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+        **kwargs,
+    )
+
+
+def model_batch(
+    batch_size: int = 3, n_obs: int = 2, horizon: int = 10, seed: int = 0
+) -> dict[str, torch.Tensor]:
+    """A processed training batch (what the preprocessor hands ``forward``), references attached."""
+    g = torch.Generator().manual_seed(seed)
+    batch = {
+        CAMERA: torch.rand(batch_size, n_obs, 3, CAM, CAM, generator=g),
+        "observation.state": torch.randn(batch_size, n_obs, STATE_DIM, generator=g),
+        "observation.contact": torch.randint(0, 2, (batch_size, n_obs, 2), generator=g).float(),
+        "action": torch.randn(batch_size, horizon, ACTION_DIM, generator=g),
+        "action_is_pad": torch.zeros(batch_size, horizon, dtype=torch.bool),
+    }
+    for key in TACTILE:
+        batch[key] = torch.rand(batch_size, n_obs, 3, TAC, TAC, generator=g) * 2 - 1
+        batch[f"{key}.reference"] = torch.rand(batch_size, n_obs, 3, TAC, TAC, generator=g) * 2 - 1
+    return batch
+
+
+# ------------------------------------------------------------------------------------------------
+# Fixtures
+# ------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("data") / "caat_diffusion_tiny")
+
+
+def train(dataset_root: Path, output_dir: Path, steps: int, overrides: dict | None = None, *extra: str):
+    return run_cli(
+        "lerobot-train",
+        "--policy.type=caat_diffusion",
+        *cli_args(overrides),
+        f"--dataset.repo_id={REPO_ID}",
+        f"--dataset.root={dataset_root}",
+        "--dataset.use_imagenet_stats=false",
+        f"--output_dir={output_dir}",
+        f"--steps={steps}",
+        f"--save_freq={steps}",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--log_freq=1",
+        "--seed=1",
+        "--wandb.enable=false",
+        *extra,
+    )
+
+
+@pytest.fixture(scope="module")
+def trained(dataset_root, tmp_path_factory) -> Path:
+    """A caat-fusion run of the real CLI (2 steps); returns its output dir."""
+    out = tmp_path_factory.mktemp("runs") / "caat"
+    proc = train(dataset_root, out, 2)
+    assert "contact_loss" in proc.stdout + proc.stderr
+    return out
+
+
+def pretrained_dir(run: Path) -> Path:
+    return run / "checkpoints" / "last" / "pretrained_model"
+
+
+# ------------------------------------------------------------------------------------------------
+# The real CLI
+# ------------------------------------------------------------------------------------------------
+def test_cli_train_caat_writes_checkpoint(trained):
+    model_dir = pretrained_dir(trained)
+    config = json.loads((model_dir / "config.json").read_text())
+    assert config["type"] == "caat_diffusion"
+    assert config["horizon"] == 10  # stock Diffusion rejects this horizon
+    assert sorted(config["tactile_features"]) == TACTILE
+    assert "observation.contact" not in config["input_features"]
+    for name in (
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+        "train_config.json",
+    ):
+        assert (model_dir / name).is_file(), name
+    steps = json.loads((model_dir / "policy_preprocessor.json").read_text())["steps"]
+    names = [s.get("registry_name") for s in steps]
+    assert "caat_tactile_processor" in names
+    assert {"rename_observations_processor", "device_processor", "normalizer_processor"} <= set(names)
+
+
+@pytest.mark.parametrize("fusion", ["concat", "gate"])
+def test_cli_train_other_fusion_modes(dataset_root, tmp_path, fusion):
+    train(dataset_root, tmp_path / fusion, 2, {"fusion": fusion})
+    config = json.loads((pretrained_dir(tmp_path / fusion) / "config.json").read_text())
+    assert config["fusion"] == fusion
+
+
+def test_cli_resume(trained):
+    config_path = pretrained_dir(trained) / "train_config.json"
+    run_cli("lerobot-train", f"--config_path={config_path}", "--resume=true", "--steps=4", "--save_freq=4")
+    assert (trained / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()
+    state = json.loads(
+        (trained / "checkpoints" / "last" / "training_state" / "training_step.json").read_text()
+    )
+    assert state["step"] == 4
+
+
+def preset_config(name: str) -> tuple[dict, CAATDiffusionConfig]:
+    preset = json.loads((REPO_ROOT / "configs" / name).read_text())
+    policy = {k: v for k, v in preset["policy"].items() if k != "type"}
+    return preset, CAATDiffusionConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in policy.items()}
+    )
+
+
+def test_cpu_preset_parses():
+    preset, config = preset_config("caat_diffusion_cpu.json")
+    assert preset["policy"]["type"] == "caat_diffusion"
+    assert (config.inference_scheduler_type, config.num_inference_steps) == ("DDIM", 10)
+
+
+def test_paper_preset_parses():
+    """The paper preset is a valid train config for `lerobot-train --config_path=...`."""
+    from lerobot.configs.train import TrainPipelineConfig
+
+    preset, config = preset_config("caat_diffusion_paper.json")
+    assert (config.n_layers, config.horizon, config.num_train_timesteps) == (8, 10, 100)
+    assert (config.n_obs_steps, config.n_action_steps) == (2, 8)
+    assert preset["batch_size"] == 64
+    optimizer = config.get_optimizer_preset()
+    assert type(optimizer).__name__ == "AdamWConfig"
+    assert (optimizer.lr, optimizer.weight_decay) == (1e-5, 1e-4)
+    assert config.get_scheduler_preset().name == "constant"
+    assert set(preset) <= {f.name for f in TrainPipelineConfig.__dataclass_fields__.values()}
+
+
+# ------------------------------------------------------------------------------------------------
+# Loading, processors, inference on raw observations
+# ------------------------------------------------------------------------------------------------
+def load_trained(run: Path):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    model_dir = pretrained_dir(run)
+    policy = CAATDiffusionPolicy.from_pretrained(model_dir)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(model_dir))
+    return policy, pre, post
+
+
+def test_from_pretrained_select_action_raw_observations(trained):
+    policy, pre, post = load_trained(trained)
+    assert not policy.training
+    assert getattr(policy, "newly_initialized_keys", []) == []
+    policy.reset()
+    torch.manual_seed(0)
+    actions = []
+    for step in range(10):  # n_action_steps = 8: two chunks
+        obs = pre(raw_observation(step, contact=step >= 5))
+        action = post(policy.select_action(obs))
+        assert action.shape == (1, ACTION_DIM) and torch.isfinite(action).all()
+        actions.append(action)
+    # The reference was captured from the first observation of the episode...
+    first = pre(raw_observation(0))
+    captured = policy._episode_reference.frames
+    expected = torch.stack([first[k] for k in TACTILE], dim=-4)
+    torch.testing.assert_close(captured[:, 0], expected)
+    # ...and is recaptured after reset().
+    policy.reset()
+    assert policy._episode_reference.frames is None
+    assert all(len(q) == 0 for q in policy._queues.values())
+    policy.select_action(pre(raw_observation(42, contact=True)))
+    second = pre(raw_observation(42, contact=True))
+    torch.testing.assert_close(
+        policy._episode_reference.frames[:, 0], torch.stack([second[k] for k in TACTILE], -4)
+    )
+
+
+def test_recorded_reference_keys_are_queued_per_observation_step():
+    refs = [f"{k}_ref" for k in TACTILE]
+    config = tiny_config(reference_mode="key", reference_keys=refs, num_train_timesteps=4)
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    config.input_features.update({r: PolicyFeature(FeatureType.VISUAL, (3, TAC, TAC)) for r in refs})
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(config).eval()
+    assert not any(r in policy.config.input_features for r in refs)
+    step = {
+        k: v[:1, -1] for k, v in model_batch(1).items() if not k.startswith("action")
+    }  # has <key>.reference
+    policy.select_action(step)
+    assert len(policy._queues[f"{TACTILE[0]}.reference"]) == config.n_obs_steps
+    assert policy._episode_reference.frames is None  # the recorded reference was used, nothing captured
+    missing = {k: v for k, v in step.items() if not k.endswith(".reference")}
+    policy.reset()
+    with pytest.raises(KeyError, match="reference"):
+        policy.select_action(missing)
+
+
+def test_ddim_selectable_at_inference_without_retraining(trained):
+    policy, pre, post = load_trained(trained)
+    assert type(policy.diffusion.noise_scheduler).__name__ == "DDPMScheduler"
+    calls = []
+    handle = policy.diffusion.denoiser.register_forward_hook(lambda *a: calls.append(1))
+    policy.config.inference_scheduler_type = "DDIM"
+    policy.config.num_inference_steps = 5
+    policy.reset()
+    action = post(policy.select_action(pre(raw_observation(0))))
+    handle.remove()
+    assert len(calls) == 5 and torch.isfinite(action).all()
+    # Training still noises with the training scheduler.
+    assert type(policy.diffusion.noise_scheduler).__name__ == "DDPMScheduler"
+
+
+def test_save_load_exact(tmp_path):
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config())
+    policy.save_pretrained(tmp_path)
+    loaded = CAATDiffusionPolicy.from_pretrained(tmp_path)
+    a, b = policy.state_dict(), loaded.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    policy.eval()
+    batch = {k: v for k, v in model_batch(1).items() if not k.startswith("action")}
+    noise = torch.randn(1, 10, ACTION_DIM)
+    outputs = []
+    for p in (policy, loaded):
+        torch.manual_seed(3)  # DDPM sampling draws fresh noise at every step
+        outputs.append(p.predict_action_chunk(batch, noise=noise))
+    torch.testing.assert_close(outputs[0], outputs[1], rtol=0, atol=0)
+
+
+def test_determinism_under_seed():
+    def run() -> tuple[float, torch.Tensor]:
+        torch.manual_seed(123)
+        policy = CAATDiffusionPolicy(tiny_config())
+        policy.train()
+        loss, _ = policy.forward(model_batch())
+        policy.eval()
+        policy.reset()
+        torch.manual_seed(7)
+        return loss.item(), policy.select_action(
+            {
+                k: v[:1, -1]
+                for k, v in model_batch().items()
+                if not k.startswith("action") and "reference" not in k
+            }
+        )
+
+    (loss_a, act_a), (loss_b, act_b) = run(), run()
+    assert loss_a == loss_b
+    assert torch.equal(act_a, act_b)
+
+
+# ------------------------------------------------------------------------------------------------
+# Denoiser: caching, attention pattern, fusion modes, horizon, no tactile
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("fusion", ["caat", "concat", "gate"])
+def test_observation_tokens_encoded_once_per_chunk_and_cache_is_exact(fusion):
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config(fusion=fusion, num_train_timesteps=8)).eval()
+    batch = {k: v for k, v in model_batch(2).items() if not k.startswith("action")}
+    noise = torch.randn(2, 10, ACTION_DIM)
+    counts = {"obs": 0, "prefix": 0}
+    original_prepare = policy.diffusion._prepare_global_conditioning
+    original_states = TransformerDenoiser.observation_states
+
+    def prepare(b):
+        counts["obs"] += 1
+        return original_prepare(b)
+
+    def states(self, ctx):
+        if ctx.layer_states is None or not self.config.cache_observation_tokens:
+            counts["prefix"] += 1
+        return original_states(self, ctx)
+
+    policy.diffusion._prepare_global_conditioning = prepare
+    TransformerDenoiser.observation_states = states
+    try:
+        torch.manual_seed(0)
+        cached = policy.predict_action_chunk(batch, noise=noise)
+        assert counts == {"obs": 1, "prefix": 1}  # 8 denoising steps, observation encoded once
+        policy.config.cache_observation_tokens = False
+        torch.manual_seed(0)
+        uncached = policy.predict_action_chunk(batch, noise=noise)
+        assert counts == {"obs": 2, "prefix": 9}
+    finally:
+        TransformerDenoiser.observation_states = original_states
+    torch.testing.assert_close(cached, uncached, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("fusion", ["caat", "concat", "gate"])
+@pytest.mark.parametrize("contact", [True, False])
+def test_dropping_masked_tactile_tokens_is_exact(fusion, contact):
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config(fusion=fusion, num_train_timesteps=4)).eval()
+    batch = {k: v for k, v in model_batch(3).items() if not k.startswith("action")}
+    for key in TACTILE:
+        batch[f"{key}.reference"] = batch[key].clone()
+        if contact:
+            batch[key][0, :, :, :8, :8] = torch.rand(2, 3, 8, 8)  # sample 0: a quarter changed
+            batch[key][2, -1] = torch.rand(3, TAC, TAC)  # sample 2: all changed at the current step
+    noise = torch.randn(3, 10, ACTION_DIM)
+    outputs, widths = [], []
+    for drop in (True, False):
+        policy.config.drop_masked_tactile_tokens = drop
+        torch.manual_seed(1)
+        outputs.append(policy.predict_action_chunk(batch, noise=noise))  # fused attention path
+        with policy.capture_attention() as record:
+            torch.manual_seed(1)
+            recorded = policy.predict_action_chunk(batch, noise=noise)  # explicit path with weights
+        torch.testing.assert_close(recorded, outputs[-1], rtol=1e-5, atol=1e-5)
+        widths.append(record["weights"][0].shape[-1])
+        keep = record["keep"]
+    assert (0 < keep.float().mean() < 1) if contact else not keep.any()
+    assert widths[0] < widths[1]  # fewer keys with the masked tokens removed (none at all without contact)
+    torch.testing.assert_close(outputs[0], outputs[1], rtol=1e-5, atol=1e-5)
+
+
+def test_observation_states_do_not_depend_on_noisy_actions():
+    """With the default pattern the observation stream never attends to time/action tokens."""
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config(num_train_timesteps=8)).eval()
+    batch = {k: v for k, v in model_batch(2).items() if not k.startswith("action")}
+    inputs_batch, _ = policy._gather(batch)
+    inputs_batch["observation.images"] = torch.stack([inputs_batch[CAMERA]], dim=-4)
+    ctx = policy.diffusion._prepare_global_conditioning(inputs_batch)
+    denoiser = policy.diffusion.denoiser
+    denoiser(torch.randn(2, 10, ACTION_DIM), torch.tensor([1, 5]), ctx)
+    first = [s.clone() for s in ctx.layer_states]
+    ctx.layer_states = None
+    denoiser(torch.randn(2, 10, ACTION_DIM), torch.tensor([7, 0]), ctx)
+    for a, b in zip(first, ctx.layer_states, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_full_bidirectional_attention_option_trains_and_samples():
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config(obs_attends_to_actions=True, num_train_timesteps=4))
+    loss, metrics = policy.forward(model_batch())
+    loss.backward()
+    assert torch.isfinite(loss) and "contact_loss" in metrics
+    policy.eval()
+    batch = {k: v for k, v in model_batch(1).items() if not k.startswith("action")}
+    assert policy.predict_action_chunk(batch).shape == (1, 8, ACTION_DIM)
+
+
+def test_caat_readout_uses_contact_gammas_and_gradients_reach_caat():
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config(num_train_timesteps=4, use_ground_truth_contact=True))
+    batch = model_batch()
+    batch["observation.contact"][:] = 0
+    batch["observation.contact"][0, -1] = 1  # sample 0 is in contact at the current step
+    with policy.capture_attention() as record:
+        loss, metrics = policy.forward(batch)
+    loss.backward()
+    gamma_v, gamma_tau = record["gammas"][1], record["gammas"][2]
+    torch.testing.assert_close(gamma_v, torch.tensor([0.3, 0.7, 0.7]))
+    torch.testing.assert_close(gamma_tau, torch.tensor([0.7, 0.3, 0.3]))
+    weights = record["weights"][0]
+    layout = record["layout"]
+    # Each group's readout weights sum to its gamma (nothing fully masked here).
+    tactile = weights[..., layout.group_slice(2)].sum(-1)
+    torch.testing.assert_close(tactile, gamma_tau[:, None].expand_as(tactile), rtol=0, atol=1e-5)
+    caat = policy.diffusion.caat
+    assert caat.proj.weight.grad is not None and caat.contact_detector is not None
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in caat.contact_detector.parameters())
+
+
+def test_horizon_not_multiple_of_eight_and_n_obs_steps_one():
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    with pytest.raises(ValueError, match="horizon"):
+        DiffusionConfig(horizon=10)
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(
+        tiny_config(horizon=7, n_obs_steps=1, n_action_steps=5, num_train_timesteps=4)
+    )
+    batch = model_batch(2, n_obs=1, horizon=7)  # the dataset keeps a length-1 time axis
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
+    policy.eval()
+    obs = {k: v[:1, 0] for k, v in batch.items() if not k.startswith("action")}
+    assert policy.select_action(obs).shape == (1, ACTION_DIM)
+
+
+def test_without_tactile_is_a_camera_state_transformer():
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config(use_tactile=False, num_train_timesteps=4))
+    assert not policy.config.has_tactile and not hasattr(policy.diffusion, "caat")
+    assert not any("tactile" in k for k in policy.config.input_features)
+    loss, metrics = policy.forward(model_batch())
+    assert torch.isfinite(loss) and metrics == {}
+    policy.eval()
+    obs = {k: v[:1, -1] for k, v in model_batch().items() if k in (CAMERA, "observation.state")}
+    assert policy.select_action(obs).shape == (1, ACTION_DIM)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="n_action_steps"):
+        tiny_config(n_action_steps=10)
+    with pytest.raises(ValueError, match="dim_model"):
+        tiny_config(dim_model=30)
+    with pytest.raises(ValueError, match="inference_scheduler_type"):
+        tiny_config(inference_scheduler_type="Euler")
+    with pytest.raises(ValueError, match="fusion"):
+        tiny_config(fusion="sum")
+
+
+# ------------------------------------------------------------------------------------------------
+# Bad inputs raise clear errors
+# ------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def loaded(trained):
+    return load_trained(trained)
+
+
+def test_missing_tactile_key(loaded):
+    policy, pre, _ = loaded
+    obs = raw_observation()
+    del obs[TACTILE[1]]
+    with pytest.raises(KeyError, match="tactile_right"):
+        pre(obs)
+    policy.reset()
+    processed = pre(raw_observation())
+    del processed[TACTILE[0]]
+    with pytest.raises(KeyError, match="tactile_left"):
+        policy.select_action(processed)
+
+
+def test_wrong_channel_count(loaded):
+    policy, pre, _ = loaded
+    obs = raw_observation()
+    obs[TACTILE[0]] = obs[TACTILE[0]][:1]
+    with pytest.raises(ValueError, match="channels"):
+        pre(obs)
+    policy.reset()
+    processed = pre(raw_observation())
+    processed[TACTILE[1]] = processed[TACTILE[1]][:, :1]
+    with pytest.raises(ValueError, match="channels"):
+        policy.select_action(processed)
+
+
+def test_nan_tactile(loaded):
+    policy, pre, _ = loaded
+    obs = raw_observation()
+    obs[TACTILE[0]][0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        pre(obs)
