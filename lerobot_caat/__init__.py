@@ -7,9 +7,19 @@ Importing this package registers, with LeRobot:
 LeRobot's CLIs import it automatically through the ``lerobot_policy_caat`` distribution.
 """
 
-from lerobot_caat import processor  # noqa: F401  (registers caat_tactile_processor)
+from lerobot_caat import (
+    envs,  # noqa: F401  (registers the caat_tactile env type; MuJoCo loads lazily)
+    processor,  # noqa: F401  (registers caat_tactile_processor)
+)
 from lerobot_caat.policies.caat_act import CAATACTConfig
 from lerobot_caat.policies.caat_diffusion import CAATDiffusionConfig  # noqa: F401
+
+try:  # caat_pi0 (registers with LeRobot's CLIs) needs the `pi` extra; the plugin imports without it.
+    from lerobot_caat.policies.caat_pi0 import CAATPI0Config  # noqa: F401
+except ImportError as _err:
+    import logging
+
+    logging.getLogger(__name__).debug("caat_pi0 is not available (install the `pi` extra): %s", _err)
 
 __version__ = "0.1.0"
 

@@ -11,7 +11,8 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
 
-from lerobot_caat.core.constants import reference_key
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
+from lerobot_caat.core.tactile_images import prepare_tactile
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
 from lerobot_caat.policies.caat_act.modeling_caat_act import CAATACTPolicy
 from lerobot_caat.processor import CAATTactileProcessorStep
@@ -74,6 +75,7 @@ def make_batch(b: int = 4, seed: int = 1, tactile: bool = True, references: bool
             if references:
                 batch[reference_key(key)] = torch.rand(b, 3, TACTILE_SIZE, TACTILE_SIZE, generator=g) * 2 - 1
         batch["observation.contact"] = torch.randint(0, 2, (b, 2), generator=g).float()
+        batch[TACTILE_PREPARED_KEY] = torch.tensor(True)  # values are already in the prepared range
     return batch
 
 
@@ -214,10 +216,9 @@ def test_training_reference_is_first_frame_of_the_same_episode(tactile_dataset):
     idx = [25, 3, 14, 9]
     items = [ds[i] for i in idx]
     batch = {k: torch.stack([it[k] for it in items]) for k in [*TACTILE_KEYS, "episode_index"]}
-    from lerobot_caat.core.tactile_images import prepare_tactile
-
     for key in TACTILE_KEYS:
         batch[key] = prepare_tactile(batch[key], (16, 16), "symmetric")
+    batch[TACTILE_PREPARED_KEY] = torch.tensor(True)
     inputs = policy.gather_tactile(batch)
     for row, i in enumerate(idx):
         ep = int(ds[i]["episode_index"])
@@ -372,3 +373,25 @@ def test_backbone_lr_group_is_kept():
     assert {id(p) for p in groups[1]["params"]} == backbone
     caat = {id(p) for p in policy.model.caat.parameters() if p.requires_grad}
     assert caat <= {id(p) for p in groups[0]["params"]}
+
+
+def test_policy_prepares_raw_tactile_when_the_processor_step_did_not_run(caplog):
+    """Processors from a stock checkpoint lack the tactile step: the policy applies the same transform."""
+    policy = make_policy()
+    policy.eval()
+    prepared = make_batch(2)
+    raw = dict(prepared)
+    del raw[TACTILE_PREPARED_KEY]
+    for key in TACTILE_KEYS:  # raw frames: [0, 1] at another resolution
+        raw[key] = torch.nn.functional.interpolate((prepared[key] + 1) / 2, size=(32, 32), mode="nearest")
+        prepared[key] = prepare_tactile(raw[key], (16, 16), "symmetric")
+    with caplog.at_level(logging.WARNING):
+        from_raw = policy.gather_tactile(raw)
+    assert "did not go through the `caat_tactile_processor` step" in caplog.text
+    policy.reset()
+    from_prepared = policy.gather_tactile(prepared)
+    assert from_raw.tactile.shape == (2, 2, 3, 16, 16)
+    assert torch.equal(from_raw.tactile, from_prepared.tactile)
+    assert torch.equal(from_raw.reference, from_prepared.reference)
+    policy.reset()
+    assert policy.predict_action_chunk(raw).shape == (2, 4, 4)

@@ -12,15 +12,15 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import json  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
+from caat_test_utils import run_cli, synthetic_tactile_frame, write_tactile_dataset  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401  (registers caat_diffusion before any config is parsed)
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import (  # noqa: E402
     CAATDiffusionPolicy,
@@ -30,7 +30,6 @@ from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import (  # no
 # Two threads on two shared cores oversubscribe badly (40x slower denoising steps measured).
 torch.set_num_threads(1)
 
-BIN = Path(sys.executable).parent
 REPO_ROOT = Path(__file__).resolve().parents[1]
 REPO_ID = "local/caat_diffusion_tiny"
 CAMERA = "observation.images.front"
@@ -71,59 +70,9 @@ def cli_args(overrides: dict | None = None) -> list[str]:
     return out
 
 
-def run_cli(name: str, *args: str, timeout: int = 300) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(
-        [str(BIN / name), *args], capture_output=True, text=True, timeout=timeout, env=env, check=False
-    )
-    if proc.returncode != 0:
-        raise AssertionError(
-            f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-        )
-    return proc
-
-
-def tactile_frame(rng: np.random.Generator, contact: bool) -> np.ndarray:
-    """Constant gel background plus noise, and a bright blob while in contact."""
-    frame = np.full((TAC, TAC, 3), (90, 120, 160), dtype=np.float32) + rng.normal(0, 2, (TAC, TAC, 3))
-    if contact:
-        cy, cx = rng.integers(TAC // 4, 3 * TAC // 4, size=2)
-        yy, xx = np.mgrid[:TAC, :TAC]
-        frame += 120 * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * (TAC / 6) ** 2))[..., None]
-    return np.clip(frame, 0, 255).astype(np.uint8)
-
-
 def write_dataset(root: Path, episodes: int = 3, frames: int = 12, seed: int = 0) -> Path:
     """A real LeRobotDataset v3 (image storage): contact starts halfway through each episode."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    image = {"dtype": "image", "names": ["height", "width", "channels"]}
-    features = {
-        CAMERA: {**image, "shape": (CAM, CAM, 3)},
-        **{k: {**image, "shape": (TAC, TAC, 3)} for k in TACTILE},
-        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
-        "observation.contact": {"dtype": "float32", "shape": (2,), "names": ["left", "right"]},
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
-    }
-    ds = LeRobotDataset.create(REPO_ID, fps=10, features=features, root=root, use_videos=False)
-    rng = np.random.default_rng(seed)
-    for _ in range(episodes):
-        for t in range(frames):
-            left, right = t >= frames // 2, t >= frames // 2 and t % 2 == 0
-            ds.add_frame(
-                {
-                    CAMERA: rng.integers(0, 255, (CAM, CAM, 3), dtype=np.uint8),
-                    TACTILE[0]: tactile_frame(rng, left),
-                    TACTILE[1]: tactile_frame(rng, right),
-                    "observation.state": rng.normal(size=STATE_DIM).astype(np.float32),
-                    "observation.contact": np.array([left, right], dtype=np.float32),
-                    "action": rng.normal(size=ACTION_DIM).astype(np.float32),
-                    "task": "lift the bottle",
-                }
-            )
-        ds.save_episode()
-    ds.finalize()
-    return root
+    return write_tactile_dataset(root, repo_id=REPO_ID, episodes=episodes, frames=frames, seed=seed)
 
 
 def raw_observation(seed: int = 0, contact: bool = False) -> dict[str, torch.Tensor]:
@@ -134,7 +83,7 @@ def raw_observation(seed: int = 0, contact: bool = False) -> dict[str, torch.Ten
         "observation.state": torch.from_numpy(rng.normal(size=STATE_DIM).astype(np.float32)),
     }
     for key in TACTILE:
-        obs[key] = torch.from_numpy(tactile_frame(rng, contact)).permute(2, 0, 1).float() / 255.0
+        obs[key] = torch.from_numpy(synthetic_tactile_frame(rng, contact)).permute(2, 0, 1).float() / 255.0
     return obs
 
 
@@ -170,6 +119,7 @@ def model_batch(
     for key in TACTILE:
         batch[key] = torch.rand(batch_size, n_obs, 3, TAC, TAC, generator=g) * 2 - 1
         batch[f"{key}.reference"] = torch.rand(batch_size, n_obs, 3, TAC, TAC, generator=g) * 2 - 1
+    batch[TACTILE_PREPARED_KEY] = torch.tensor(True)  # as the caat_tactile_processor step marks it
     return batch
 
 
@@ -333,8 +283,9 @@ def test_recorded_reference_keys_are_queued_per_observation_step():
     policy = CAATDiffusionPolicy(config).eval()
     assert not any(r in policy.config.input_features for r in refs)
     step = {
-        k: v[:1, -1] for k, v in model_batch(1).items() if not k.startswith("action")
+        k: v[:1, -1] for k, v in model_batch(1).items() if not k.startswith("action") and v.ndim
     }  # has <key>.reference
+    step[TACTILE_PREPARED_KEY] = torch.tensor(True)
     policy.select_action(step)
     assert len(policy._queues[f"{TACTILE[0]}.reference"]) == config.n_obs_steps
     assert policy._episode_reference.frames is None  # the recorded reference was used, nothing captured
@@ -389,7 +340,7 @@ def test_determinism_under_seed():
         torch.manual_seed(7)
         return loss.item(), policy.select_action(
             {
-                k: v[:1, -1]
+                k: v[:1, -1] if v.ndim else v
                 for k, v in model_batch().items()
                 if not k.startswith("action") and "reference" not in k
             }
@@ -528,7 +479,7 @@ def test_horizon_not_multiple_of_eight_and_n_obs_steps_one():
     loss, _ = policy.forward(batch)
     assert torch.isfinite(loss)
     policy.eval()
-    obs = {k: v[:1, 0] for k, v in batch.items() if not k.startswith("action")}
+    obs = {k: v[:1, 0] if v.ndim else v for k, v in batch.items() if not k.startswith("action")}
     assert policy.select_action(obs).shape == (1, ACTION_DIM)
 
 

@@ -16,7 +16,7 @@ import torch
 from safetensors.torch import load_model as load_model_as_safetensor
 from torch import Tensor
 
-from lerobot_caat.core.constants import reference_key
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.contact_detector import contact_loss_and_accuracy
 from lerobot_caat.core.reference import EpisodeReference, EpisodeReferenceCache
 from lerobot_caat.core.tactile_images import check_tactile_frame, tactile_transform
@@ -61,8 +61,40 @@ class CAATPolicyMixin:
     # ------------------------------------------------------------------------------------------
     # Inputs
     # ------------------------------------------------------------------------------------------
+    def ensure_tactile_prepared(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Apply the tactile transform here if the ``caat_tactile_processor`` step did not run.
+
+        That happens when LeRobot loads the processors saved with a stock checkpoint (e.g. fine-tuning from
+        ``lerobot/pi0_base`` or a stock ACT run): they lack the tactile step. Raw frames are then validated
+        and prepared exactly as the step would (``first_frame`` references only: recorded-key and
+        blank-image references need the step). Returns ``batch`` (a marked copy when it prepared frames).
+        """
+        if TACTILE_PREPARED_KEY in batch or not self.config.has_tactile:
+            return batch
+        if self.config.reference_mode != "first_frame":
+            raise KeyError(
+                f"reference_mode={self.config.reference_mode!r} needs the `caat_tactile_processor` step in the "
+                "preprocessor, but the batch did not go through it (processors from a stock checkpoint?)."
+            )
+        if not getattr(self, "_warned_unprepared", False):
+            logger.warning(
+                "Tactile frames did not go through the `caat_tactile_processor` step (processors from a stock "
+                "checkpoint?); %s applies the same tactile transform itself.",
+                type(self).__name__,
+            )
+            self._warned_unprepared = True
+        batch = dict(batch)
+        prepare = tactile_transform(self.config)
+        for key in self.config.tactile_sensor_keys:
+            if key in batch:
+                check_tactile_frame(key, batch[key], self.config.tactile_channels)
+                batch[key] = prepare(batch[key])
+        batch[TACTILE_PREPARED_KEY] = torch.ones((), dtype=torch.bool)
+        return batch
+
     def gather_tactile(self, batch: dict[str, Tensor]) -> TactileInputs:
         """Stack the batch's tactile frames and resolve their no-contact references."""
+        batch = self.ensure_tactile_prepared(batch)
         config = self.config
         keys = config.tactile_sensor_keys
         missing = [k for k in keys if k not in batch]

@@ -22,7 +22,7 @@ from lerobot.processor import (
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 from torch import Tensor
 
-from lerobot_caat.core.constants import reference_key
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.reference import load_reference_image
 from lerobot_caat.core.tactile_images import check_tactile_frame, prepare_tactile
 
@@ -100,6 +100,7 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
                 check_tactile_frame(f"reference image {self.reference_images[i]}", reference, self.channels)
                 reference = self._prepare(reference)
                 observation[reference_key(key)] = reference.expand_as(observation[key])
+        observation[TACTILE_PREPARED_KEY] = torch.ones((), dtype=torch.bool)
         return observation
 
     def get_config(self) -> dict[str, Any]:

@@ -48,7 +48,13 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from lerobot.utils.import_utils import require_package
 from torch import Tensor, nn
 
-from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE, reference_key
+from lerobot_caat.core.constants import (
+    GROUP_CAMERA,
+    GROUP_PROPRIO,
+    GROUP_TACTILE,
+    TACTILE_PREPARED_KEY,
+    reference_key,
+)
 from lerobot_caat.core.fusion import ModalityLayout, group_scales, partitioned_attention
 from lerobot_caat.core.policy_mixin import CAATPolicyMixin, TactileInputs
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens, sincos_2d
@@ -520,9 +526,13 @@ class CAATDiffusionPolicy(CAATPolicyMixin, DiffusionPolicy):
         """Action chunk (B, n_action_steps, A) from the queues (online) or from a batch with history (offline)."""
         if not self.config.has_tactile:
             return super().predict_action_chunk(batch, noise=noise)
+        batch = self.ensure_tactile_prepared(batch)
         queues_populated = any(len(q) > 0 for q in self._queues.values())
         if queues_populated:
+            # The queues hold frames from batches that `select_action` already prepared.
+            marker = batch[TACTILE_PREPARED_KEY]
             batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in batch if k in self._queues}
+            batch[TACTILE_PREPARED_KEY] = marker
         else:
             batch = dict(batch)
             for key in [*self.config.image_features, *self._tactile_queue_keys()]:
@@ -564,4 +574,5 @@ class CAATDiffusionPolicy(CAATPolicyMixin, DiffusionPolicy):
         """Stock ``select_action`` (queues, chunking); tactile keys are queued like the cameras."""
         if ACTION in batch:
             batch = dict(batch)
-        return super().select_action(batch, noise=noise)
+        # Prepare raw tactile frames (if the tactile step did not run) before they enter the queues.
+        return super().select_action(self.ensure_tactile_prepared(batch), noise=noise)

@@ -1,0 +1,108 @@
+"""LeRobot env config ``caat_tactile``: ``--env.type=caat_tactile --env.task=LiftBottle-v0``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_caat.envs.registry import (
+    ACTION_DIM,
+    GYM_NAMESPACE,
+    MAX_TACTILE_RES,
+    MIN_TACTILE_RES,
+    STATE_DIM,
+    TASK_NAMES,
+    default_episode_steps,
+)
+
+CAMERAS = ("front",)
+TACTILE_SENSORS = ("tactile_left", "tactile_right")
+
+
+def _check_res(name: str, value: int, lo: int, hi: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
+        raise ValueError(f"--env.{name}={value!r} is invalid: expected an integer in [{lo}, {hi}].")
+
+
+@EnvConfig.register_subclass("caat_tactile")
+@dataclass
+class CaatTactileEnvConfig(EnvConfig):
+    """MuJoCo visuo-tactile gripper tasks (see ``docs/envs.md``).
+
+    Observations: ``observation.images.front`` (camera), ``observation.images.tactile_left`` /
+    ``tactile_right`` (GelSight-like RGB), ``observation.state`` (7-D). Action: absolute EE target
+    ``(x, y, z, yaw)`` + absolute grip command (5-D).
+    """
+
+    task: str | None = "LiftBottle-v0"
+    fps: int = 20
+    episode_length: int | None = None  # None: the task's default (150 steps)
+    observation_height: int = 96
+    observation_width: int = 96
+    tactile_height: int = 64
+    tactile_width: int = 64
+    contact_at_start: bool | None = None  # None: the task's default
+    tactile_noise_std: float = 2.0
+    tactile_drift_std: float = 0.15
+    render_mode: str = "rgb_array"
+    visualization_height: int = 256
+    visualization_width: int = 256
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.task not in TASK_NAMES:
+            raise ValueError(f"--env.task={self.task!r} is unknown. Valid tasks: {list(TASK_NAMES)}.")
+        _check_res("observation_height", self.observation_height, 16, 1024)
+        _check_res("observation_width", self.observation_width, 16, 1024)
+        _check_res("tactile_height", self.tactile_height, MIN_TACTILE_RES, MAX_TACTILE_RES)
+        _check_res("tactile_width", self.tactile_width, MIN_TACTILE_RES, MAX_TACTILE_RES)
+        if self.fps != 20:
+            raise ValueError(f"--env.fps={self.fps} is invalid: caat_tactile runs its controller at 20 Hz.")
+        if self.episode_length is not None and self.episode_length < 1:
+            raise ValueError(f"--env.episode_length={self.episode_length} is invalid: expected >= 1 or None.")
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+            f"{OBS_IMAGES}.front": PolicyFeature(
+                type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3)
+            ),
+        }
+        for s in TACTILE_SENSORS:
+            self.features[f"{OBS_IMAGES}.{s}"] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=(self.tactile_height, self.tactile_width, 3)
+            )
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+        for k in (*CAMERAS, *TACTILE_SENSORS):
+            self.features_map[f"{OBS_IMAGES}.{k}"] = f"{OBS_IMAGES}.{k}"
+
+    @property
+    def package_name(self) -> str:
+        return "lerobot_caat.envs"
+
+    @property
+    def gym_id(self) -> str:
+        return f"{GYM_NAMESPACE}/{self.task}"
+
+    @property
+    def max_episode_steps(self) -> int:
+        return self.episode_length or default_episode_steps(self.task)
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
+            "tactile_height": self.tactile_height,
+            "tactile_width": self.tactile_width,
+            "contact_at_start": self.contact_at_start,
+            "tactile_noise_std": self.tactile_noise_std,
+            "tactile_drift_std": self.tactile_drift_std,
+            "render_mode": self.render_mode,
+            "visualization_height": self.visualization_height,
+            "visualization_width": self.visualization_width,
+            "max_episode_steps": self.max_episode_steps,
+        }

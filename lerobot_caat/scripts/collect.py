@@ -1,0 +1,400 @@
+"""Collect scripted-expert demonstrations of a caat_tactile task into a LeRobotDataset (v3).
+
+Example::
+
+    lerobot-caat-collect --env.task=LiftBottle-v0 --num_episodes=150 --seed=0 \\
+        --dataset.repo_id=local/lift_bottle --dataset.root=outputs/data/lift_bottle
+
+Only successful episodes are kept (the number discarded is reported). Episode attempt ``i`` uses env seed
+``seed + i``; the kept episodes are the first ``num_episodes`` successful attempts in attempt order, so the
+dataset does not depend on the number of workers.
+
+Crash safety / resume: every finished attempt is first written atomically to a staging folder next to the
+dataset (``<root>.staging``). The LeRobotDataset is only built once enough successes are staged, so an
+interrupted run (Ctrl-C, kill, power loss) never leaves a half-written dataset: re-running the same command
+reuses the staged attempts and continues. The staging folder is deleted when the dataset is complete.
+
+Saved alongside the data: one no-contact reference image per tactile sensor at
+``<root>/meta/tactile_reference/<sensor>.png`` (for the policy's ``image`` reference mode).
+"""
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lerobot_caat.envs._gl import configure_mujoco_gl
+
+configure_mujoco_gl()
+
+from lerobot.configs import parser  # noqa: E402
+
+from lerobot_caat.envs.configuration_caat_tactile import (  # noqa: E402
+    CAMERAS,
+    TACTILE_SENSORS,
+    CaatTactileEnvConfig,
+)
+
+logger = logging.getLogger(__name__)
+
+STATE_NAMES = ["x", "y", "z", "yaw", "finger_left", "finger_right", "grip_command"]
+ACTION_NAMES = ["x", "y", "z", "yaw", "grip"]
+STAGING_VERSION = 1
+
+
+@dataclass
+class CollectDatasetConfig:
+    """Where and how to write the dataset (mirrors ``lerobot-record``'s ``--dataset.*``)."""
+
+    repo_id: str = "local/caat_tactile"
+    root: str | None = None  # default: $HF_LEROBOT_HOME/<repo_id>
+    video: bool = False  # False: lossless PNG images in parquet (default); True: AV1/H.264 video (lossy)
+    push_to_hub: bool = False
+    private: bool = False
+    tags: list[str] | None = None
+    image_writer_threads: int = 4
+
+
+@dataclass
+class CollectConfig:
+    env: CaatTactileEnvConfig = field(default_factory=CaatTactileEnvConfig)
+    dataset: CollectDatasetConfig = field(default_factory=CollectDatasetConfig)
+    num_episodes: int = 50  # successful episodes to keep
+    seed: int = 0
+    num_workers: int | None = None  # default: number of CPU cores (at most 8)
+    max_attempts: int | None = None  # default: 3 * num_episodes + 20
+    resume: bool = True  # reuse staged attempts of an interrupted run with the same settings
+    expert_touch_blind: bool = False  # collect the touch-blind expert instead (diagnostics only)
+
+    def __post_init__(self) -> None:
+        if self.num_episodes < 1:
+            raise ValueError(f"--num_episodes={self.num_episodes} is invalid: expected >= 1.")
+        if self.num_workers is not None and self.num_workers < 1:
+            raise ValueError(f"--num_workers={self.num_workers} is invalid: expected >= 1.")
+        if self.max_attempts is not None and self.max_attempts < self.num_episodes:
+            raise ValueError(
+                f"--max_attempts={self.max_attempts} is invalid: expected >= --num_episodes={self.num_episodes}."
+            )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Episode rollout (runs in workers)
+# ---------------------------------------------------------------------------------------------------------
+_WORKER_ENV = None
+
+
+def _make_env(env_cfg: CaatTactileEnvConfig):
+    from lerobot_caat.envs.tactile_env import CaatTactileEnv
+
+    kw = dict(env_cfg.gym_kwargs)
+    kw.pop("max_episode_steps")
+    return CaatTactileEnv(task=env_cfg.task, **kw)
+
+
+def expert_seed(seed: int, index: int) -> int:
+    return (seed * 1_000_003 + index * 7919 + 12345) % (2**31)
+
+
+def run_expert_episode(env, env_seed: int, exp_seed: int, max_steps: int, touch_blind: bool = False) -> dict:
+    """Roll out the scripted expert; returns per-frame arrays (obs_t, action_t pairs) and the outcome."""
+    obs, info = env.reset(seed=env_seed)
+    expert = env.task.make_expert(exp_seed, touch_blind=touch_blind)
+    frames: dict[str, list] = {k: [] for k in (*CAMERAS, *TACTILE_SENSORS, "state", "action", "contact")}
+    success = False
+    for _ in range(max_steps):
+        action = expert.act(obs)
+        for k in (*CAMERAS, *TACTILE_SENSORS):
+            frames[k].append(obs["pixels"][k])
+        frames["state"].append(obs["agent_pos"])
+        frames["action"].append(action)
+        frames["contact"].append(info["contact"])
+        obs, _, terminated, truncated, info = env.step(action)
+        if info["is_success"]:
+            success = True
+        if terminated or truncated:
+            break
+    out = {k: np.stack(v) for k, v in frames.items()}
+    metrics = {
+        k: float(v) for k, v in info.items() if isinstance(v, int | float | np.floating) and k != "is_success"
+    }
+    return {"arrays": out, "success": success, "failure": str(info.get("failure", "")), "metrics": metrics}
+
+
+def _worker_init(env_cfg_dict: dict) -> None:
+    global _WORKER_ENV
+    _WORKER_ENV = _make_env(CaatTactileEnvConfig(**env_cfg_dict))
+
+
+def _stage_path(staging: Path, index: int, ok: bool) -> Path:
+    return staging / f"ep_{index:06d}.{'npz' if ok else 'fail.json'}"
+
+
+def _write_atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _run_and_stage(job: tuple[int, int, int, int, bool, str]) -> tuple[int, bool, int, str]:
+    index, env_seed, exp_seed, max_steps, touch_blind, staging = job
+    ep = run_expert_episode(_WORKER_ENV, env_seed, exp_seed, max_steps, touch_blind)
+    n = len(ep["arrays"]["action"])
+    staging_p = Path(staging)
+    meta = {
+        "index": index,
+        "env_seed": env_seed,
+        "steps": n,
+        "failure": ep["failure"],
+        "metrics": ep["metrics"],
+    }
+    if ep["success"]:
+        arrays = dict(ep["arrays"])
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+        _write_atomic(_stage_path(staging_p, index, True), lambda f: np.savez(f, **arrays))
+    else:
+        _write_atomic(_stage_path(staging_p, index, False), lambda f: f.write(json.dumps(meta).encode()))
+    return index, ep["success"], n, ep["failure"]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Dataset writing
+# ---------------------------------------------------------------------------------------------------------
+def dataset_features(env_cfg: CaatTactileEnvConfig, video: bool) -> dict[str, dict]:
+    """LeRobotDataset feature spec written by the collector."""
+    vis = "video" if video else "image"
+    feats: dict[str, dict] = {
+        "observation.images.front": {
+            "dtype": vis,
+            "shape": (env_cfg.observation_height, env_cfg.observation_width, 3),
+            "names": ["height", "width", "channels"],
+        },
+    }
+    for s in TACTILE_SENSORS:
+        feats[f"observation.images.{s}"] = {
+            "dtype": vis,
+            "shape": (env_cfg.tactile_height, env_cfg.tactile_width, 3),
+            "names": ["height", "width", "channels"],
+        }
+    feats["observation.state"] = {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES}
+    feats["action"] = {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": ACTION_NAMES}
+    feats["observation.contact"] = {"dtype": "float32", "shape": (2,), "names": ["left", "right"]}
+    return feats
+
+
+def save_tactile_references(root: Path, env_cfg: CaatTactileEnvConfig) -> dict[str, Path]:
+    """Write the no-contact reference image of each tactile sensor to ``meta/tactile_reference/<s>.png``."""
+    import cv2
+
+    from lerobot_caat.envs.tactile_env import GelSightRenderer
+
+    out_dir = root / "meta" / "tactile_reference"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ref = GelSightRenderer(env_cfg.tactile_height, env_cfg.tactile_width).reference()
+    paths = {}
+    for s in TACTILE_SENSORS:
+        p = out_dir / f"{s}.png"
+        cv2.imwrite(str(p), cv2.cvtColor(ref, cv2.COLOR_RGB2BGR))
+        paths[s] = p
+    return paths
+
+
+def build_dataset(cfg: CollectConfig, root: Path, staged: list[Path]) -> Any:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if root.exists():
+        shutil.rmtree(root)  # a partial build from an interrupted run: rebuild from the staging folder
+    ds = LeRobotDataset.create(
+        repo_id=cfg.dataset.repo_id,
+        fps=cfg.env.fps,
+        features=dataset_features(cfg.env, cfg.dataset.video),
+        root=root,
+        robot_type="caat_tactile_gripper",
+        use_videos=cfg.dataset.video,
+        image_writer_threads=cfg.dataset.image_writer_threads,
+    )
+    task = _make_task_description(cfg.env.task)
+    from tqdm import tqdm
+
+    for path in tqdm(staged, desc="writing dataset", unit="ep"):
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files if k != "meta"}
+        for t in range(len(arrays["action"])):
+            frame = {f"observation.images.{k}": arrays[k][t] for k in (*CAMERAS, *TACTILE_SENSORS)}
+            frame["observation.state"] = arrays["state"][t].astype(np.float32)
+            frame["action"] = arrays["action"][t].astype(np.float32)
+            frame["observation.contact"] = arrays["contact"][t].astype(np.float32)
+            frame["task"] = task
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    save_tactile_references(root, cfg.env)
+    return ds
+
+
+def _make_task_description(task: str) -> str:
+    from lerobot_caat.envs.tasks import TASKS
+
+    return TASKS[task].description
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Main
+# ---------------------------------------------------------------------------------------------------------
+def _staging_signature(cfg: CollectConfig) -> dict:
+    env = asdict(cfg.env)
+    env.pop("features", None)
+    env.pop("features_map", None)
+    return {"version": STAGING_VERSION, "env": env, "seed": cfg.seed, "touch_blind": cfg.expert_touch_blind}
+
+
+def _prepare_staging(cfg: CollectConfig, root: Path) -> Path:
+    staging = Path(str(root) + ".staging")
+    sig_path = staging / "collect_config.json"
+    sig = _staging_signature(cfg)
+    if staging.exists() and cfg.resume and sig_path.exists():
+        old = json.loads(sig_path.read_text())
+        if old != json.loads(json.dumps(sig)):
+            diff = sorted(
+                k
+                for k in set(old) | set(sig)
+                if json.dumps(old.get(k), sort_keys=True) != json.dumps(sig.get(k), sort_keys=True)
+            )
+            raise ValueError(
+                f"Staged attempts in {staging} were collected with different settings ({diff}). "
+                "Re-run with the original settings, or pass --resume=false to discard them."
+            )
+        return staging
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
+    sig_path.write_text(json.dumps(sig, indent=2))
+    return staging
+
+
+def _scan_staging(staging: Path) -> dict[int, bool]:
+    done: dict[int, bool] = {}
+    for p in staging.iterdir():
+        if p.name.startswith("ep_") and not p.name.endswith(".tmp"):
+            idx = int(p.name[3:9])
+            done[idx] = p.name.endswith(".npz")
+        elif p.name.endswith(".tmp"):
+            p.unlink()  # torn write from an interrupted run
+    return done
+
+
+def collect(cfg: CollectConfig) -> Path:
+    """Run the collection; returns the dataset root."""
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+    from tqdm import tqdm
+
+    root = Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
+    staging_exists = Path(str(root) + ".staging").exists()
+    if root.exists() and (root / "meta" / "info.json").exists() and not staging_exists:
+        raise FileExistsError(
+            f"A dataset already exists at {root}. Choose another --dataset.root or delete it first."
+        )
+    staging = _prepare_staging(cfg, root)
+    done = _scan_staging(staging)
+    max_attempts = cfg.max_attempts or 3 * cfg.num_episodes + 20
+    workers = cfg.num_workers or min(8, os.cpu_count() or 1)
+    max_steps = cfg.env.max_episode_steps
+
+    def n_success_prefix() -> tuple[int, int]:
+        """Successes/failures among the contiguous staged prefix that counts towards the dataset."""
+        s = f = 0
+        for i in range(max_attempts):
+            if i not in done or s >= cfg.num_episodes:
+                break
+            s, f = (s + 1, f) if done[i] else (s, f + 1)
+        return s, f
+
+    s0, f0 = n_success_prefix()
+    if done:
+        logger.info(f"Resuming from {staging}: {len(done)} staged attempts ({s0} usable successes).")
+    t0 = time.perf_counter()
+    pbar = tqdm(total=cfg.num_episodes, initial=s0, desc=f"collecting {cfg.env.task}", unit="ep")
+    pbar.set_postfix(discarded=f0)
+
+    def pending():
+        for i in range(max_attempts):
+            if i not in done:
+                yield (
+                    i,
+                    cfg.seed + i,
+                    expert_seed(cfg.seed, i),
+                    max_steps,
+                    cfg.expert_touch_blind,
+                    str(staging),
+                )
+
+    def record(idx: int, ok: bool) -> bool:
+        done[idx] = ok
+        s, f = n_success_prefix()
+        pbar.n = s
+        pbar.set_postfix(discarded=f, refresh=False)
+        pbar.refresh()
+        return s >= cfg.num_episodes
+
+    if s0 < cfg.num_episodes:
+        env_cfg_dict = {k: v for k, v in asdict(cfg.env).items() if k not in ("features", "features_map")}
+        if workers == 1:
+            _worker_init(env_cfg_dict)
+            for job in pending():
+                idx, ok, _, _ = _run_and_stage(job)
+                if record(idx, ok):
+                    break
+        else:
+            ctx = mp.get_context("forkserver")
+            with ctx.Pool(workers, initializer=_worker_init, initargs=(env_cfg_dict,)) as pool:
+                for idx, ok, _, _ in pool.imap(_run_and_stage, pending(), chunksize=1):
+                    if record(idx, ok):
+                        pool.terminate()
+                        break
+    pbar.close()
+    s, f = n_success_prefix()
+    if s < cfg.num_episodes:
+        raise RuntimeError(
+            f"Only {s} successful episodes in {max_attempts} attempts ({f} discarded); raise --max_attempts."
+        )
+    kept = sorted(i for i, ok in done.items() if ok)[: cfg.num_episodes]
+    last = kept[-1]
+    discarded = sum(1 for i, ok in done.items() if not ok and i < last)
+    collect_s = time.perf_counter() - t0
+    logger.info(f"{cfg.num_episodes} successful episodes, {discarded} discarded, in {collect_s:.1f} s.")
+    print(f"Kept {cfg.num_episodes} successful episodes; discarded {discarded} failed attempts.")
+
+    ds = build_dataset(cfg, root, [_stage_path(staging, i, True) for i in kept])
+    shutil.rmtree(staging, ignore_errors=True)
+    print(
+        f"Dataset written to {root} ({ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames) "
+        f"in {time.perf_counter() - t0:.1f} s."
+    )
+    if cfg.dataset.push_to_hub:
+        ds.push_to_hub(tags=cfg.dataset.tags, private=cfg.dataset.private)
+    return root
+
+
+@parser.wrap()
+def collect_main(cfg: CollectConfig) -> Path:
+    from lerobot.utils.utils import init_logging
+
+    init_logging()
+    return collect(cfg)
+
+
+def main() -> None:
+    collect_main()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,358 @@
+"""caat_pi0: real CLI training (full and LoRA), loading, warm start from stock pi0, joint == cached, errors."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("transformers")
+pytest.importorskip("peft")
+
+from caat_pi0_test_utils import (  # noqa: E402
+    make_tiny_tokenizer,
+    raw_batch,
+    tiny_caat_config,
+    tiny_cli_args,
+    tiny_stock_pi0,
+)
+from caat_test_utils import TACTILE_KEYS, run_cli  # noqa: E402
+
+import lerobot_caat  # noqa: E402, F401
+from lerobot_caat.core.constants import reference_key  # noqa: E402
+from lerobot_caat.policies.caat_pi0.modeling_caat_pi0 import CAATPI0Policy  # noqa: E402
+from lerobot_caat.policies.caat_pi0.processor_caat_pi0 import make_caat_pi0_pre_post_processors  # noqa: E402
+
+# caat_pi0 fields a stock pi0 config.json lacks (or that the tiny tests change), passed to the warm start.
+WARM_START_FIELDS = {
+    "vision_variant",
+    "tokenizer_name",
+    "tactile_image_size",
+    "tactile_patch_size",
+    "tactile_encoder_dim",
+    "contact_detector_channels",
+}
+LANG_TOKENS, LANG_MASK = "observation.language.tokens", "observation.language.attention_mask"
+
+
+@pytest.fixture(scope="module")
+def tokenizer(tmp_path_factory) -> Path:
+    return make_tiny_tokenizer(tmp_path_factory.mktemp("tok") / "tiny_tokenizer")
+
+
+def train(dataset, tokenizer: Path, out: Path, *extra: str, steps: int = 2) -> tuple[Path, str]:
+    repo_id, root = dataset
+    proc = run_cli(
+        "lerobot-train",
+        "--policy.type=caat_pi0",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        f"--output_dir={out}",
+        f"--steps={steps}",
+        "--batch_size=4",
+        f"--save_freq={steps}",
+        "--log_freq=1",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        *tiny_cli_args(tokenizer),
+        *extra,
+    )
+    return out / "checkpoints" / f"{steps:06d}" / "pretrained_model", proc.stdout + proc.stderr
+
+
+@pytest.fixture(scope="module")
+def cli_checkpoint(tactile_dataset, tokenizer, tmp_path_factory) -> Path:
+    ckpt, log = train(tactile_dataset, tokenizer, tmp_path_factory.mktemp("pi0") / "out")
+    assert re.search(r"step:2 .*contact_loss:[0-9.]+ .*caat_blend:", log), log[-3000:]
+    return ckpt
+
+
+def caat_param_names(policy) -> list[str]:
+    return sorted(k for k in policy.state_dict() if k.startswith("model.caat."))
+
+
+def prepared(config, batch_size: int = 2, seed: int = 0, with_reference: bool = True) -> dict:
+    """Preprocessed batch; a blank reference so that only the touched patches are kept."""
+    preprocessor, _ = make_caat_pi0_pre_post_processors(config, None)
+    batch = preprocessor(raw_batch(batch_size, seed))
+    if with_reference:
+        for key in TACTILE_KEYS:
+            batch[reference_key(key)] = torch.full_like(batch[key], 0.4 * 2 - 1)
+    return batch
+
+
+def model_inputs(policy, batch):
+    policy._set_caat_inputs(batch)
+    images, img_masks = policy._preprocess_images(batch)
+    return images, img_masks, batch[LANG_TOKENS], batch[LANG_MASK], policy.prepare_state(batch)
+
+
+# ------------------------------------------------------------------------------------------------
+# Real CLI
+# ------------------------------------------------------------------------------------------------
+def test_lerobot_train_then_from_pretrained_processors_and_select_action(cli_checkpoint, tokenizer):
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    config = json.loads((cli_checkpoint / "config.json").read_text())
+    assert config["type"] == "caat_pi0" and config["paligemma_variant"] == "gemma_tiny"
+    assert config["tokenizer_name"] == str(tokenizer)
+    assert sorted(config["tactile_features"]) == TACTILE_KEYS
+    assert "observation.contact" not in config["input_features"]
+    steps = [
+        s["registry_name"]
+        for s in json.loads((cli_checkpoint / "policy_preprocessor.json").read_text())["steps"]
+    ]
+    assert steps == [
+        "rename_observations_processor",
+        "to_batch_processor",
+        "pi0_new_line_processor",
+        "tokenizer_processor",
+        "caat_tactile_processor",
+        "device_processor",
+        "relative_actions_processor",
+        "normalizer_processor",
+    ]
+    reloaded = PreTrainedConfig.from_pretrained(cli_checkpoint)
+    assert type(reloaded).__name__ == "CAATPI0Config" and reloaded.vision_variant == "siglip_tiny"
+
+    policy = CAATPI0Policy.from_pretrained(cli_checkpoint)
+    assert policy.newly_initialized_keys == []
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(cli_checkpoint))
+    for episode in range(2):
+        policy.reset()
+        for t in range(5):  # chunk 4: the second chunk is predicted at t=4
+            obs = {k: v[0] for k, v in raw_batch(1, seed=10 * episode + t).items()}
+            action = postprocessor(policy.select_action(preprocessor(obs)))
+            assert action.shape == (1, 4) and torch.isfinite(action).all()
+
+
+def test_stock_pi0_warm_start_then_lerobot_train_lora(tactile_dataset, tokenizer, tmp_path):
+    """Stock pi0 -> warm-start checkpoint (caat_pi0 processors) -> real `lerobot-train --peft.method_type=LORA`."""
+    from safetensors import safe_open
+
+    from lerobot_caat.policies.caat_pi0.warm_start import main as warm_start
+
+    tiny_stock_pi0(seed=4).save_pretrained(tmp_path / "stock")
+    repo_id, root = tactile_dataset
+    caat_flags = [a for a in tiny_cli_args(tokenizer) if a.split("=")[0].split(".")[-1] in WARM_START_FIELDS]
+    warm_start(
+        [f"--pi0={tmp_path / 'stock'}", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}"]
+        + [f"--output_dir={tmp_path / 'warm'}", *caat_flags]
+    )
+    warm = CAATPI0Policy.from_pretrained(tmp_path / "warm")
+    assert warm.newly_initialized_keys == [] and torch.all(warm.model.caat.readout_blend.weight == 0)
+    steps = [
+        s["registry_name"]
+        for s in json.loads((tmp_path / "warm" / "policy_preprocessor.json").read_text())["steps"]
+    ]
+    assert "caat_tactile_processor" in steps
+
+    ckpt, log = train(
+        tactile_dataset,
+        tokenizer,
+        tmp_path / "lora",
+        f"--policy.pretrained_path={tmp_path / 'warm'}",
+        "--peft.method_type=LORA",
+        "--peft.r=4",
+    )
+    with safe_open(str(ckpt / "adapter_model.safetensors"), framework="pt") as f:
+        keys = list(f.keys())
+    caat = sorted(k.removeprefix("base_model.model.") for k in keys if ".caat." in k)
+    assert caat == caat_param_names(warm)  # every CAAT tensor is fully trained and saved with the adapter
+    assert any("lora_A" in k for k in keys)
+    learnable = int(re.search(r"num_learnable_params=(\d+)", log).group(1))
+    total = int(re.search(r"num_total_params=(\d+)", log).group(1))
+    assert learnable < total / 100
+
+
+def test_peft_adds_caat_to_fully_trained_modules(tokenizer, caplog):
+    policy = CAATPI0Policy(tiny_caat_config(tokenizer))
+    policy.config.pretrained_path = "local/pretend"
+    n_caat = len(caat_param_names(policy))
+    peft_model = policy.wrap_with_peft(
+        peft_cli_overrides={"method_type": "LORA", "r": 2, "full_training_modules": []}
+    )
+    assert "adding it" in caplog.text
+    trainable = {n for n, p in peft_model.named_parameters() if p.requires_grad}
+    caat = [n for n in trainable if ".caat.modules_to_save." in n]
+    assert len(caat) == n_caat and any(n.endswith("readout_blend.weight") for n in caat)
+    batch = prepared(policy.config)
+    batch["action"], batch["action_is_pad"] = torch.randn(2, 4, 4), torch.zeros(2, 4, dtype=torch.bool)
+    peft_model.train()
+    loss, _ = peft_model(batch)
+    loss.backward()
+    blend = next(
+        p
+        for n, p in peft_model.named_parameters()
+        if n.endswith("modules_to_save.default.readout_blend.weight")
+    )
+    assert blend.grad is not None and blend.grad.abs().sum() > 0
+
+
+# ------------------------------------------------------------------------------------------------
+# Warm start, joint == cached, masking
+# ------------------------------------------------------------------------------------------------
+def test_stock_pi0_checkpoint_warm_starts_identically(tokenizer, tmp_path, caplog):
+    stock = tiny_stock_pi0(seed=3)
+    stock.save_pretrained(tmp_path / "stock")
+    policy = CAATPI0Policy.from_pretrained(tmp_path / "stock", config=tiny_caat_config(tokenizer))
+    # Exactly the CAAT tensors are new, and the message says so (no "Could not load" from pi0's loader).
+    assert policy.newly_initialized_keys == caat_param_names(policy)
+    assert "newly initialised CAAT modules" in caplog.text and "Could not load" not in caplog.text
+    stock.eval()
+    batch = prepared(policy.config)
+    images, img_masks, lang, lang_mask, state = model_inputs(policy, batch)
+    noise, time, actions = torch.randn(2, 4, 8), torch.tensor([0.3, 0.9]), torch.randn(2, 4, 8)
+    caat_actions = policy.model.sample_actions(images, img_masks, lang, lang_mask, state, noise=noise)
+    tokens = policy.model.tactile_tokens
+    assert 0 < tokens.keep.float().mean() < 1 and tokens.contact.any()  # tactile present, partly masked
+    stock_actions = stock.model.sample_actions(images, img_masks, lang, lang_mask, state, noise=noise)
+    assert torch.equal(caat_actions, stock_actions)
+    caat_loss = policy.model.forward(images, img_masks, lang, lang_mask, state, actions, noise, time)
+    stock_loss = stock.model.forward(images, img_masks, lang, lang_mask, state, actions, noise, time)
+    assert torch.equal(caat_loss, stock_loss)
+
+
+def test_checkpoint_that_does_not_fit_is_rejected(tokenizer, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    stock = tiny_stock_pi0()
+    stock.save_pretrained(tmp_path / "stock")
+    weights = load_file(tmp_path / "stock" / "model.safetensors")
+    config = tiny_caat_config(tokenizer)
+    dropped = dict(weights)
+    dropped.pop("model.state_proj.weight")
+    save_file(dropped, tmp_path / "stock" / "model.safetensors")
+    with pytest.raises(ValueError, match=r"does not fit.*model.state_proj.weight"):
+        CAATPI0Policy.from_pretrained(tmp_path / "stock", config=config)
+    legacy = {k.removeprefix("model."): v for k, v in weights.items()}
+    save_file(legacy, tmp_path / "stock" / "model.safetensors")
+    with pytest.raises(ValueError, match="openpi-style key names"):
+        CAATPI0Policy.from_pretrained(tmp_path / "stock", config=config)
+
+
+@pytest.mark.parametrize(
+    ("fusion", "scaling"),
+    [("caat", "numerical"), ("caat", "learnable"), ("concat", "numerical"), ("gate", "numerical")],
+)
+def test_joint_training_path_equals_kv_cached_path(tokenizer, fusion, scaling):
+    torch.manual_seed(0)
+    policy = CAATPI0Policy(tiny_caat_config(tokenizer, fusion=fusion, scaling=scaling)).eval()
+    images, img_masks, lang, lang_mask, state = model_inputs(policy, prepared(policy.config))
+    model = policy.model
+    x_t, time = torch.randn(2, 4, 8), torch.tensor([0.2, 0.7])
+
+    def both() -> tuple[torch.Tensor, torch.Tensor]:
+        joint = model.joint_velocity(images, img_masks, lang, lang_mask, state, x_t, time)
+        prefix, cache, readout = model.cache_prefix(images, img_masks, lang, lang_mask)
+        return joint, model.cached_velocity(state, prefix, cache, x_t, time, readout)
+
+    with torch.no_grad():
+        stock_joint, stock_cached = both()
+        model.caat.readout_blend.weight.copy_(torch.tensor([0.6, 1.0]))
+        joint, cached = both()
+    assert (joint - cached).abs().max() <= 1e-5 and (stock_joint - stock_cached).abs().max() <= 1e-5
+    assert (joint - stock_joint).abs().max() > 1e-3  # the readout really changed
+
+
+def test_masked_tactile_tokens_are_never_keys(tokenizer):
+    policy = CAATPI0Policy(tiny_caat_config(tokenizer)).eval()
+    with torch.no_grad():
+        policy.model.caat.readout_blend.weight.fill_(1.0)
+    batch = prepared(policy.config)
+    for path in ("joint", "cached"):
+        with policy.capture_attention() as record:
+            images, img_masks, lang, lang_mask, state = model_inputs(policy, batch)
+            if path == "joint":
+                policy.model.joint_velocity(
+                    images, img_masks, lang, lang_mask, state, torch.randn(2, 4, 8), torch.rand(2)
+                )
+            else:
+                policy.model.sample_actions(images, img_masks, lang, lang_mask, state)
+        tactile = record["key_groups"] == 1
+        keep = record["keep"]
+        assert 0 < keep.float().mean() < 1
+        for weights in record["weights"]:  # (B, Lq, Lk) per expert layer
+            tactile_weights = weights[..., tactile]
+            assert (tactile_weights.permute(1, 0, 2)[:, ~keep] == 0).all()
+            assert (tactile_weights.permute(1, 0, 2)[:, keep] > 0).any()
+            # Per-group readouts: gamma_v + gamma_tau + language/state (+ actions for action queries).
+            gammas = record["gammas"][:, :2].sum(1)
+            assert torch.allclose(weights[:, 1:].sum(-1), (gammas + 2)[:, None], atol=1e-5)
+
+
+def test_without_tactile_is_stock_pi0(tokenizer):
+    stock = tiny_stock_pi0(seed=5)
+    torch.manual_seed(5)
+    policy = CAATPI0Policy(tiny_caat_config(tokenizer, use_tactile=False))
+    assert not hasattr(policy.model, "caat")
+    ours, theirs = policy.state_dict(), stock.state_dict()
+    assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)
+
+
+def test_caat_learning_rate_param_group(tokenizer):
+    policy = CAATPI0Policy(tiny_caat_config(tokenizer, optimizer_lr_caat=1e-3))
+    groups = policy.get_optim_params()
+    assert groups[1]["lr"] == 1e-3 and len(groups[1]["params"]) == len(caat_param_names(policy))
+
+
+@pytest.mark.parametrize("preset", ["caat_pi0_paper.json", "caat_pi0_cpu.json"])
+def test_presets_parse(preset):
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+
+    path = Path(__file__).parents[1] / "configs" / preset
+    with draccus.config_type("json"):
+        cfg = draccus.parse(TrainPipelineConfig, str(path), args=["--dataset.repo_id=local/x"])
+    assert type(cfg.policy).__name__ == "CAATPI0Config"
+    if preset == "caat_pi0_paper.json":
+        assert cfg.peft.method_type == "LORA" and cfg.batch_size == 64 and cfg.policy.optimizer_lr == 1e-5
+        assert cfg.policy.is_stock_size
+
+
+# ------------------------------------------------------------------------------------------------
+# Bad inputs
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"paligemma_variant": "gemma_7b"}, "paligemma_variant"),
+        ({"action_expert_variant": "gemma_2b"}, "gemma_tiny.*both"),
+        ({"vision_variant": "siglip_huge"}, "vision_variant"),
+        ({"tokenizer_name": ""}, "tokenizer_name"),
+        ({"optimizer_lr_caat": 0.0}, "optimizer_lr_caat"),
+        ({"n_action_steps": 9}, "n_action_steps"),
+        ({"fusion": "sum"}, "fusion"),
+    ],
+)
+def test_bad_config_values_are_named(tokenizer, fields, message):
+    with pytest.raises(ValueError, match=message):
+        tiny_caat_config(tokenizer, **fields)
+
+
+def test_bad_tactile_inputs_raise_clear_errors(tokenizer):
+    config = tiny_caat_config(tokenizer)
+    policy = CAATPI0Policy(config).eval()
+    preprocessor, _ = make_caat_pi0_pre_post_processors(config, None)
+    batch = raw_batch(1)
+    del batch[TACTILE_KEYS[1]]
+    with pytest.raises(KeyError, match=r"tactile_right.*expected 2 tactile sensors"):
+        preprocessor(batch)
+    batch = raw_batch(1)
+    batch[TACTILE_KEYS[0]] = batch[TACTILE_KEYS[0]][:, :1]
+    with pytest.raises(ValueError, match=r"tactile_left.*1 channels, expected 3"):
+        preprocessor(batch)
+    # A pipeline without the tactile step (e.g. a stock pi0 checkpoint's): raw frames are refused.
+    batch = prepared(config, batch_size=1)
+    batch[TACTILE_KEYS[0]] = torch.rand(1, 3, 24, 24)
+    batch[TACTILE_KEYS[1]] = torch.rand(1, 3, 24, 24)
+    with pytest.raises(ValueError, match="caat_tactile_processor"):
+        policy.select_action(batch)
+    batch = prepared(config, batch_size=1)
+    del batch[TACTILE_KEYS[0]]
+    with pytest.raises(KeyError, match=r"trained with 2 tactile sensors"):
+        policy.select_action(batch)

@@ -1,0 +1,98 @@
+"""End to end: collect 2 demos, train a tiny caat_act with lerobot-train, evaluate it with lerobot-eval."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+BIN = Path(sys.executable).parent
+ENV_ARGS = [
+    "--env.type=caat_tactile",
+    "--env.task=LiftBottle-v0",
+    "--env.observation_height=32",
+    "--env.observation_width=32",
+    "--env.tactile_height=16",
+    "--env.tactile_width=16",
+    "--env.episode_length=15",
+]
+TINY = [
+    "--policy.dim_model=32",
+    "--policy.n_heads=2",
+    "--policy.dim_feedforward=64",
+    "--policy.n_encoder_layers=1",
+    "--policy.n_decoder_layers=1",
+    "--policy.n_vae_encoder_layers=1",
+    "--policy.chunk_size=4",
+    "--policy.n_action_steps=4",
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.tactile_image_size=[16,16]",
+    "--policy.tactile_patch_size=4",
+    "--policy.tactile_encoder_dim=16",
+    "--policy.contact_detector_channels=4",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+]
+
+
+def run(name: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.run(
+        [str(BIN / name), *args], capture_output=True, text=True, timeout=timeout, env=env, check=False
+    )
+    assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return proc
+
+
+def test_collect_train_eval(tmp_path):
+    data = tmp_path / "data"
+    collect_out = run(
+        "lerobot-caat-collect",
+        "--env.task=LiftBottle-v0",
+        "--num_episodes=2",
+        "--seed=0",
+        "--num_workers=1",
+        "--dataset.repo_id=local/lift_tiny",
+        f"--dataset.root={data}",
+        *ENV_ARGS[2:6],
+    )
+    out = tmp_path / "train"
+    run(
+        "lerobot-train",
+        "--policy.type=caat_act",
+        "--dataset.repo_id=local/lift_tiny",
+        f"--dataset.root={data}",
+        f"--output_dir={out}",
+        "--steps=2",
+        "--batch_size=4",
+        "--save_freq=2",
+        "--log_freq=1",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        *TINY,
+    )
+    ckpt = out / "checkpoints" / "000002" / "pretrained_model"
+    assert (ckpt / "config.json").exists()
+    ev = tmp_path / "eval"
+    run(
+        "lerobot-eval",
+        f"--policy.path={ckpt}",
+        *ENV_ARGS,
+        "--eval.n_episodes=2",
+        "--eval.batch_size=1",
+        "--policy.device=cpu",
+        f"--output_dir={ev}",
+    )
+    assert "discarded" in collect_out.stdout
+    assert (data / "meta" / "tactile_reference" / "tactile_left.png").exists()
+    info = json.loads((ev / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2
+    assert 0.0 <= overall["pc_success"] <= 100.0
+    assert list((ev / "videos").rglob("*.mp4"))
