@@ -25,7 +25,7 @@ from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
 
 import lerobot_caat  # noqa: F401
-from lerobot_caat.core.constants import reference_key
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
 from lerobot_caat.policies.caat_act.modeling_caat_act import CAATACTPolicy
@@ -87,6 +87,7 @@ def make_batch(b, cam, tac, chunk, device):
         cur = ref.clone()
         cur[:, :, : tac // 2, : tac // 2] += 0.5  # a contact patch: some tokens kept, some masked
         batch[k], batch[reference_key(k)] = cur, ref
+    batch[TACTILE_PREPARED_KEY] = torch.tensor(True)  # as if the caat_tactile_processor step ran
     return {k: v.to(device) for k, v in batch.items()}
 
 
@@ -128,7 +129,7 @@ def main():
     for p in policies.values():
         p.to(args.device)
     batch = make_batch(args.batch, cam, tac, act["chunk_size"], args.device)
-    one = {k: v[:1] for k, v in batch.items()}
+    one = {k: v[:1] if v.ndim else v for k, v in batch.items()}
     opts = {n: torch.optim.AdamW(p.parameters(), lr=1e-5) for n, p in policies.items()}
 
     def train_step(name):

@@ -356,3 +356,27 @@ def test_bad_tactile_inputs_raise_clear_errors(tokenizer):
     del batch[TACTILE_KEYS[0]]
     with pytest.raises(KeyError, match=r"trained with 2 tactile sensors"):
         policy.select_action(batch)
+
+
+def test_stock_pi0_processors_without_the_tactile_step_still_work(tokenizer, tmp_path, caplog):
+    """`lerobot-train --policy.pretrained_path=<stock pi0>` keeps the stock preprocessor (no tactile step)."""
+    from lerobot.processor import PolicyProcessorPipeline
+
+    from lerobot_caat.processor import CAATTactileProcessorStep
+
+    tiny_stock_pi0(seed=5).save_pretrained(tmp_path / "stock")
+    policy = CAATPI0Policy.from_pretrained(tmp_path / "stock", config=tiny_caat_config(tokenizer))
+    full, _ = make_caat_pi0_pre_post_processors(policy.config, None)
+    stock_like = PolicyProcessorPipeline(
+        steps=[s for s in full.steps if not isinstance(s, CAATTactileProcessorStep)], name=full.name
+    )
+    batch = raw_batch(1)
+    with caplog.at_level("WARNING"):
+        policy.reset()
+        torch.manual_seed(0)
+        from_stock = policy.select_action(stock_like(dict(batch)))
+    assert "did not go through the `caat_tactile_processor` step" in caplog.text
+    policy.reset()
+    torch.manual_seed(0)
+    from_full = policy.select_action(full(dict(batch)))
+    torch.testing.assert_close(from_stock, from_full)

@@ -8,11 +8,9 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import json  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
 
-BIN = Path(sys.executable).parent
+from caat_test_utils import TINY_ACT_ARGS, run_cli  # noqa: E402
+
 ENV_ARGS = [
     "--env.type=caat_tactile",
     "--env.task=LiftBottle-v0",
@@ -22,37 +20,11 @@ ENV_ARGS = [
     "--env.tactile_width=16",
     "--env.episode_length=15",
 ]
-TINY = [
-    "--policy.dim_model=32",
-    "--policy.n_heads=2",
-    "--policy.dim_feedforward=64",
-    "--policy.n_encoder_layers=1",
-    "--policy.n_decoder_layers=1",
-    "--policy.n_vae_encoder_layers=1",
-    "--policy.chunk_size=4",
-    "--policy.n_action_steps=4",
-    "--policy.pretrained_backbone_weights=null",
-    "--policy.tactile_image_size=[16,16]",
-    "--policy.tactile_patch_size=4",
-    "--policy.tactile_encoder_dim=16",
-    "--policy.contact_detector_channels=4",
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-]
-
-
-def run(name: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.run(
-        [str(BIN / name), *args], capture_output=True, text=True, timeout=timeout, env=env, check=False
-    )
-    assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    return proc
 
 
 def test_collect_train_eval(tmp_path):
     data = tmp_path / "data"
-    collect_out = run(
+    collect_out = run_cli(
         "lerobot-caat-collect",
         "--env.task=LiftBottle-v0",
         "--num_episodes=2",
@@ -63,7 +35,7 @@ def test_collect_train_eval(tmp_path):
         *ENV_ARGS[2:6],
     )
     out = tmp_path / "train"
-    run(
+    run_cli(
         "lerobot-train",
         "--policy.type=caat_act",
         "--dataset.repo_id=local/lift_tiny",
@@ -75,12 +47,12 @@ def test_collect_train_eval(tmp_path):
         "--log_freq=1",
         "--num_workers=0",
         "--wandb.enable=false",
-        *TINY,
+        *TINY_ACT_ARGS,
     )
     ckpt = out / "checkpoints" / "000002" / "pretrained_model"
     assert (ckpt / "config.json").exists()
     ev = tmp_path / "eval"
-    run(
+    run_cli(
         "lerobot-eval",
         f"--policy.path={ckpt}",
         *ENV_ARGS,
