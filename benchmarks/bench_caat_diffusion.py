@@ -34,6 +34,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.utils.constants import ACTION  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import CAATDiffusionPolicy  # noqa: E402
 
@@ -83,6 +84,7 @@ def train_batch(args: argparse.Namespace, device: torch.device) -> dict[str, tor
     for key in TACTILE:
         batch[key] = torch.rand(b, t, 3, s, s) * 2 - 1
         batch[f"{key}.reference"] = batch[key][:, :1].expand(-1, t, -1, -1, -1) * 0.9
+    batch[TACTILE_PREPARED_KEY] = torch.tensor(True)  # frames are already prepared, as the tactile step does
     return {k: v.to(device) for k, v in batch.items()}
 
 
@@ -94,6 +96,7 @@ def observations(args: argparse.Namespace, device: torch.device) -> tuple[dict, 
     }
     for key in TACTILE:
         reference[key] = torch.rand(1, 3, args.tactile_size, args.tactile_size) * 2 - 1
+    reference[TACTILE_PREPARED_KEY] = torch.tensor(True)
     contact = {k: v.clone() for k, v in reference.items()}
     half = args.tactile_size // 2
     for key in TACTILE:

@@ -35,7 +35,7 @@ from lerobot.policies.pi0.configuration_pi0 import PI0Config
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 
 import lerobot_caat  # noqa: F401
-from lerobot_caat.core.constants import reference_key
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.policies.caat_pi0.configuration_caat_pi0 import CAATPI0Config
 from lerobot_caat.policies.caat_pi0.modeling_caat_pi0 import CAATPI0Policy, pi0_model_sizes
 
@@ -92,6 +92,7 @@ def make_batch(b: int, cam: int, tac: int, cams: int, config, device: str) -> di
             torch.rand(b, 3, tac // 4, tac // 4, generator=g) * 2 - 1
         )
         batch[key], batch[reference_key(key)] = frame, torch.full_like(frame, -0.2)
+    batch[TACTILE_PREPARED_KEY] = torch.tensor(True)  # as the caat_tactile_processor step marks it
     return {k: v.to(device) for k, v in batch.items()}
 
 
@@ -185,7 +186,7 @@ def main() -> None:
     }
     optimizers["caat_pi0 concat"] = optimizers["caat_pi0 caat"]
     batch = make_batch(args.batch, cam, tac, cams, policies["pi0"].config, args.device)
-    single = {k: v[:1] for k, v in batch.items()}
+    single = {k: v[:1] if v.ndim else v for k, v in batch.items()}
     caat_model = policies["caat_pi0 caat"].model
 
     def use(name: str):

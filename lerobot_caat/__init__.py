@@ -1,7 +1,7 @@
 """lerobot_caat: CAAT (contact-aware attention scaling + dynamic tactile masking) for LeRobot.
 
 Importing this package registers, with LeRobot:
-- policy types ``caat_act`` (and the other backbones as they are installed);
+- policy types ``caat_act``, ``caat_diffusion`` and ``caat_pi0`` (the latter with the ``pi`` extra);
 - the processor step ``caat_tactile_processor``;
 - the env type ``caat_tactile`` (MuJoCo tactile tasks; needs the ``sim`` extra to run).
 LeRobot's CLIs import it automatically through the ``lerobot_policy_caat`` distribution.
@@ -12,7 +12,7 @@ from lerobot_caat import (
     processor,  # noqa: F401  (registers caat_tactile_processor)
 )
 from lerobot_caat.policies.caat_act import CAATACTConfig
-from lerobot_caat.policies.caat_diffusion import CAATDiffusionConfig  # noqa: F401
+from lerobot_caat.policies.caat_diffusion import CAATDiffusionConfig
 
 try:  # caat_pi0 (registers with LeRobot's CLIs) needs the `pi` extra; the plugin imports without it.
     from lerobot_caat.policies.caat_pi0 import CAATPI0Config  # noqa: F401
@@ -23,4 +23,4 @@ except ImportError as _err:
 
 __version__ = "0.1.0"
 
-__all__ = ["CAATACTConfig"]
+__all__ = ["CAATACTConfig", "CAATDiffusionConfig"]

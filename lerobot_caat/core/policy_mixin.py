@@ -105,8 +105,8 @@ class CAATPolicyMixin:
                 f"{len(keys)} tactile sensors {keys}; the batch has {present}. Rename with --rename_map or "
                 "check the sensor count."
             )
-        for key in keys:
-            check_tactile_frame(key, batch[key], config.tactile_channels)
+        for key in keys:  # values were checked where they were prepared (step or ensure_tactile_prepared)
+            check_tactile_frame(key, batch[key], config.tactile_channels, check_finite=False)
         tactile = torch.stack([batch[k] for k in keys], dim=-4)
         reference_features, from_episode = None, False
         if all(reference_key(k) in batch for k in keys):

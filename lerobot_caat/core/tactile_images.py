@@ -14,8 +14,14 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
 
-def check_tactile_frame(key: str, frame: Tensor, channels: int | None = None) -> None:
-    """Raise a clear error for a tactile frame that cannot be used (wrong rank/channels, NaN/inf)."""
+def check_tactile_frame(
+    key: str, frame: Tensor, channels: int | None = None, check_finite: bool = True
+) -> None:
+    """Raise a clear error for a tactile frame that cannot be used (wrong rank/channels, NaN/inf).
+
+    ``check_finite`` reads every value (a device sync on GPU): the processor step does it once per batch;
+    the policy then only re-checks shapes.
+    """
     if not isinstance(frame, Tensor):
         raise TypeError(f"tactile key {key!r} must be a torch.Tensor, got {type(frame).__name__}.")
     if frame.ndim < 3:
@@ -25,7 +31,7 @@ def check_tactile_frame(key: str, frame: Tensor, channels: int | None = None) ->
             f"tactile key {key!r} has {frame.shape[-3]} channels, expected {channels} "
             f"(shape {tuple(frame.shape)}, expected (..., {channels}, H, W))."
         )
-    if frame.is_floating_point() and not torch.isfinite(frame).all():
+    if check_finite and frame.is_floating_point() and not torch.isfinite(frame).all():
         bad = (~torch.isfinite(frame)).sum().item()
         raise ValueError(f"tactile key {key!r} contains {bad} NaN/inf values.")
 
