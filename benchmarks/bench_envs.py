@@ -28,11 +28,11 @@ from lerobot_caat.envs.registry import TASK_NAMES  # noqa: E402
 
 def run_episode(env, seed: int, touch_blind: bool, blind_grip: float | None = None) -> dict:
     obs, info = env.reset(seed=seed)
-    expert = env.task.make_expert(seed + 10_000, touch_blind=touch_blind)
+    expert = env.task_spec.make_expert(seed + 10_000, touch_blind=touch_blind)
     if blind_grip is not None:
         expert.blind_grip = blind_grip
     steps = 0
-    for _ in range(env.task.max_episode_steps):
+    for _ in range(env.task_spec.max_episode_steps):
         obs, _, term, trunc, info = env.step(expert.act(obs))
         steps += 1
         if term or trunc:

@@ -25,9 +25,9 @@ def make(task: str, **kw):
 
 def rollout(env, seed: int, steps: int | None = None, touch_blind: bool = False):
     obs, info = env.reset(seed=seed)
-    expert = env.task.make_expert(seed + 10_000, touch_blind=touch_blind)
+    expert = env.task_spec.make_expert(seed + 10_000, touch_blind=touch_blind)
     trace = [(obs, info)]
-    for _ in range(steps or env.task.max_episode_steps):
+    for _ in range(steps or env.task_spec.max_episode_steps):
         obs, _, term, trunc, info = env.step(expert.act(obs))
         trace.append((obs, info))
         if term or trunc:
@@ -75,7 +75,7 @@ def test_deterministic_per_seed(task):
 def test_contact_labels_match_mujoco_contacts_and_tactile_reference():
     env = make("LiftBottle-v0", tactile_height=32, tactile_width=32)
     obs, info = env.reset(seed=0)
-    expert = env.task.make_expert(0)
+    expert = env.task_spec.make_expert(0)
     ref = env.tactile_reference()
     seen = {0.0: 0, 1.0: 0}
     m, d = env.model, env.data
@@ -170,6 +170,27 @@ def test_lerobot_make_env_and_features():
     assert batch["observation.state"].shape == (1, 7)
     assert vec.unwrapped.metadata["render_fps"] == 20
     vec.close()
+
+
+def test_async_vector_env_as_lerobot_eval_uses_it():
+    """lerobot-eval with --eval.batch_size>1 runs AsyncVectorEnv workers and reads `task`/`task_description`
+    from them: what they send back must pickle."""
+    from lerobot.envs.factory import make_env, make_env_config
+    from lerobot.envs.utils import check_env_attributes_and_types
+
+    cfg = make_env_config("caat_tactile", task="LiftBottle-v0", **SMALL)
+    vec = make_env(cfg, n_envs=2, use_async_envs=True)["caat_tactile"][0]
+    try:
+        assert isinstance(vec, gym.vector.AsyncVectorEnv)
+        check_env_attributes_and_types(vec)
+        assert list(vec.call("task")) == list(vec.call("task_description")) and isinstance(
+            vec.call("task")[0], str
+        )
+        vec.reset(seed=[0, 1])
+        obs, *_ = vec.step(np.zeros((2, 5), dtype=np.float32))
+        assert obs["pixels"]["tactile_left"].shape == (2, 16, 16, 3)
+    finally:
+        vec.close()
 
 
 def test_import_is_cheap_and_picks_gl_backend():

@@ -256,7 +256,9 @@ class CaatTactileEnv(gym.Env):
         from lerobot_caat.envs.tasks import make_task
 
         self.task_name = task
-        self.task = make_task(task)
+        # The task object (physics, expert, metrics). `task` / `task_description` are plain strings: LeRobot
+        # reads them from async vector-env workers, which must pickle what they send back.
+        self.task_spec = make_task(task)
         self.obs_h = _validate_res("observation_height", observation_height, 16, 1024)
         self.obs_w = _validate_res("observation_width", observation_width, 16, 1024)
         self.tac_h = _validate_res("tactile_height", tactile_height, MIN_TACTILE_RES, MAX_TACTILE_RES)
@@ -269,12 +271,12 @@ class CaatTactileEnv(gym.Env):
         self.contact_at_start_default = contact_at_start
         self.noise_std = float(tactile_noise_std)
         self.drift_std = float(tactile_drift_std)
-        self.task_description = self.task.description
+        self.task_description = self.task = self.task_spec.description
 
         taxels = (int(np.clip(self.tac_w // 2, 12, 48)), int(np.clip(self.tac_h // 2, 12, 48)))
         offscreen = max(self.obs_h, self.obs_w, self.vis_h, self.vis_w)
         self.model = mujoco.MjModel.from_xml_string(
-            build_model_xml(self.task.objects_xml(), taxels, offscreen)
+            build_model_xml(self.task_spec.objects_xml(), taxels, offscreen)
         )
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -288,7 +290,7 @@ class CaatTactileEnv(gym.Env):
         self._sensor_adr = [m.sensor(s).adr[0] for s in SENSORS]
         self._sensor_dim = [m.sensor(s).dim[0] for s in SENSORS]
         self._build_taxel_maps()
-        self.task.bind(self)
+        self.task_spec.bind(self)
 
         self.gel = GelSightRenderer(self.tac_h, self.tac_w)
         self._renderer: mujoco.Renderer | None = None
@@ -377,7 +379,7 @@ class CaatTactileEnv(gym.Env):
         self.data.ctrl[:4] = self._target[:4]
         self.data.ctrl[4:6] = self._target[4]
         for _ in range(int(round(seconds / PHYSICS_DT))):
-            self.task.before_substep()
+            self.task_spec.before_substep()
             mujoco.mj_step(self.model, self.data)
 
     def geom_contacts(self, geom_a: int, others: set[int] | None = None) -> list[int]:
@@ -477,7 +479,7 @@ class CaatTactileEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         cas = options.get("contact_at_start", self.contact_at_start_default)
-        self.contact_at_start = self.task.default_contact_at_start if cas is None else bool(cas)
+        self.contact_at_start = self.task_spec.default_contact_at_start if cas is None else bool(cas)
         # independent streams: task randomisation vs sensor noise (expert noise is seeded by the expert)
         task_seed, noise_seed = self.np_random.integers(0, 2**63 - 1, size=2)
         mujoco.mj_resetData(self.model, self.data)
@@ -486,16 +488,16 @@ class CaatTactileEnv(gym.Env):
         self.step_count = 0
         self._noise_rng = np.random.default_rng(int(noise_seed))
         self._drift = self._noise_rng.uniform(-2.0, 2.0, size=(2, 3))
-        self.task.reset(np.random.default_rng(int(task_seed)), self.contact_at_start)
+        self.task_spec.reset(np.random.default_rng(int(task_seed)), self.contact_at_start)
         self._finish_physics_step()
         obs = self._obs()
-        info = self._info(self.task.evaluate())
+        info = self._info(self.task_spec.evaluate())
         return obs, info
 
     def _finish_physics_step(self) -> None:
         """One physics step with sensors on so readings match the current state."""
         self.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-        self.task.before_substep()
+        self.task_spec.before_substep()
         mujoco.mj_step(self.model, self.data)
         self._read_pads()
 
@@ -514,7 +516,7 @@ class CaatTactileEnv(gym.Env):
             tgt = prev + alpha * (self._target - prev)
             d.ctrl[:4] = tgt[:4]
             d.ctrl[4:6] = tgt[4]
-            self.task.before_substep()
+            self.task_spec.before_substep()
             mujoco.mj_step(m, d)
         d.ctrl[:4] = self._target[:4]
         d.ctrl[4:6] = self._target[4]
@@ -523,7 +525,7 @@ class CaatTactileEnv(gym.Env):
         self._drift = np.clip(
             self._drift + self._noise_rng.normal(0, self.drift_std, self._drift.shape), -4, 4
         )
-        status = self.task.evaluate()
+        status = self.task_spec.evaluate()
         obs = self._obs()
         reward = 1.0 if status.success else 0.0
         terminated = bool(status.success or status.failed)

@@ -767,4 +767,4 @@ def make_task(name: str) -> TactileTask:
 
 def make_expert(env: CaatTactileEnv, seed: int, touch_blind: bool = False) -> Expert:
     """Scripted expert for ``env`` (an unwrapped ``CaatTactileEnv``) after ``env.reset``."""
-    return env.task.make_expert(seed, touch_blind)
+    return env.task_spec.make_expert(seed, touch_blind)

@@ -105,7 +105,7 @@ def expert_seed(seed: int, index: int) -> int:
 def run_expert_episode(env, env_seed: int, exp_seed: int, max_steps: int, touch_blind: bool = False) -> dict:
     """Roll out the scripted expert; returns per-frame arrays (obs_t, action_t pairs) and the outcome."""
     obs, info = env.reset(seed=env_seed)
-    expert = env.task.make_expert(exp_seed, touch_blind=touch_blind)
+    expert = env.task_spec.make_expert(exp_seed, touch_blind=touch_blind)
     frames: dict[str, list] = {k: [] for k in (*CAMERAS, *TACTILE_SENSORS, "state", "action", "contact")}
     success = False
     for _ in range(max_steps):
