@@ -66,13 +66,7 @@ def bench_experts(args: argparse.Namespace) -> None:
         for blind in (False, True):
             infos = [run_episode(env, s, blind) for s in range(args.seeds)]
             res[blind] = infos
-        metric_key = {
-            "LiftBottle-v0": "grip_force_ratio",
-            "LiftCan-v0": "grip_force_ratio",
-            "PullOutKey-v0": "grip_force_ratio",
-            "InsertTube-v0": "insertion_offset_error",
-            "PutBottleInShelf-v0": "release_gap",
-        }[task]
+        metric_key = env.task_spec.touch_metric
 
         def summary(infos: list[dict], key: str = metric_key) -> str:
             vals = np.array([float(i[key]) for i in infos])

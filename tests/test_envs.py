@@ -112,13 +112,7 @@ def test_expert_succeeds_and_reports_touch_metric(task):
         trace = rollout(env, seed)
         info = trace[-1][1]
         assert info["is_success"], f"{task} expert failed on seed {seed}: {info['failure']}"
-    metric = {
-        "LiftBottle-v0": "grip_force_ratio",
-        "LiftCan-v0": "grip_force_ratio",
-        "PullOutKey-v0": "grip_force_ratio",
-        "InsertTube-v0": "insertion_offset_error",
-        "PutBottleInShelf-v0": "release_gap",
-    }[task]
+    metric = env.task_spec.touch_metric
     assert metric in info
 
 

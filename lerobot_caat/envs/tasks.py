@@ -52,6 +52,8 @@ class TactileTask:
 
     name: str = ""
     description: str = ""
+    # The `info` key that reports whether touch was used (the headline touch-use metric of the task).
+    touch_metric: str = ""
     default_contact_at_start: bool = False
     max_episode_steps: int = 150
 
@@ -318,6 +320,7 @@ class _LiftTask(TactileTask):
 
 class LiftBottleTask(_LiftTask):
     name = "LiftBottle-v0"
+    touch_metric = "grip_force_ratio"
     description = "Lift the bottle without crushing it or letting it slip."
 
     def sample_params(self, rng: np.random.Generator) -> tuple[float, float]:
@@ -327,6 +330,7 @@ class LiftBottleTask(_LiftTask):
 
 class LiftCanTask(_LiftTask):
     name = "LiftCan-v0"
+    touch_metric = "grip_force_ratio"
     description = "Lift the slippery can without crushing it."
     obj = "can"
     radius = 0.032
@@ -387,6 +391,7 @@ class InsertTubeExpert(Expert):
 
 class InsertTubeTask(TactileTask):
     name = "InsertTube-v0"
+    touch_metric = "insertion_offset_error"
     description = "Insert the tube held in the gripper into the hole."
     default_contact_at_start = True
     radius = 0.011
@@ -535,6 +540,7 @@ class ShelfExpert(Expert):
 
 class PutBottleInShelfTask(TactileTask):
     name = "PutBottleInShelf-v0"
+    touch_metric = "release_gap"
     description = "Put the bottle down on the shelf inside the cubby and release it gently."
     default_contact_at_start = True
     radius = 0.027
@@ -652,6 +658,7 @@ class PutBottleInShelfTask(TactileTask):
 # ---------------------------------------------------------------------------------------------------------
 class PullOutKeyTask(TactileTask):
     name = "PullOutKey-v0"
+    touch_metric = "grip_force_ratio"
     description = "Pull the key out of its slot without bending it."
     default_contact_at_start = True
     key_half = (0.012, 0.005, 0.03)
