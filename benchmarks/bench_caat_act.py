@@ -2,9 +2,11 @@
 
 Compares, on the same synthetic batch and the same ACT config:
   stock `act` (camera only) | caat_act fusion=concat | fusion=gate | fusion=caat (numerical scaling)
+(the caat_act variants are one policy object with its fusion mode switched per call)
 and the masking share of a CAAT training step (masking on vs off, plus the masking op timed alone).
-Variants are timed round-robin (one repetition of each per round) so drift and background load hit all
-of them alike; the table reports medians and ratios to concat.
+Variants are timed once per round in a fresh random order (``benchmarks/timing.py``) so drift, background
+load and the state one variant leaves for the next hit all of them alike; the table reports medians and
+ratios to concat.
 
     python benchmarks/bench_caat_act.py                # CPU-sized config (dim 256, 64x64 inputs)
     python benchmarks/bench_caat_act.py --paper        # paper config (dim 512, 4 enc / 7 dec, 256^2 tactile)
@@ -14,6 +16,7 @@ of them alike; the table reports medians and ratios to concat.
 from __future__ import annotations
 
 import argparse
+import functools
 import platform
 import statistics
 import time
@@ -23,6 +26,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
+from timing import run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
@@ -107,57 +111,66 @@ def main():
     torch.set_num_threads(torch.get_num_threads())
     act, caat, feats, tactile, out, cam, tac = configs(args.paper, args.device)
 
-    policies = {
-        "act (camera only)": ACTPolicy(ACTConfig(input_features=dict(feats), output_features=out, **act))
+    stock = ACTPolicy(ACTConfig(input_features=dict(feats), output_features=out, **act))
+    # The tactile variants are one caat_act object (built with the gate, so every fusion mode can run) whose
+    # `config.fusion` / `config.tactile_masking` are switched per call: same weights, same memory, so the
+    # ratios measure the modes, not two differently initialised objects.
+    cfg = CAATACTConfig(
+        input_features={**feats, **tactile},
+        output_features=out,
+        reference_mode="key",
+        reference_keys=["ref_l", "ref_r"],
+        fusion="gate",
+        **act,
+        **caat,
+    )
+    caat_policy = CAATACTPolicy(cfg)
+    modes = {
+        "caat_act concat": {"fusion": "concat", "tactile_masking": True},
+        "caat_act gate": {"fusion": "gate", "tactile_masking": True},
+        "caat_act caat": {"fusion": "caat", "tactile_masking": True},
+        "caat_act caat, no masking": {"fusion": "caat", "tactile_masking": False},
     }
-    for name, extra in [
-        ("caat_act concat", {"fusion": "concat"}),
-        ("caat_act gate", {"fusion": "gate"}),
-        ("caat_act caat", {"fusion": "caat"}),
-        ("caat_act caat, no masking", {"fusion": "caat", "tactile_masking": False}),
-    ]:
-        cfg = CAATACTConfig(
-            input_features={**feats, **tactile},
-            output_features=out,
-            reference_mode="key",
-            reference_keys=["ref_l", "ref_r"],
-            **act,
-            **caat,
-            **extra,
-        )
-        policies[name] = CAATACTPolicy(cfg)
-    for p in policies.values():
-        p.to(args.device)
+    names = ["act (camera only)", *modes]
+    stock.to(args.device)
+    caat_policy.to(args.device)
     batch = make_batch(args.batch, cam, tac, act["chunk_size"], args.device)
     one = {k: v[:1] if v.ndim else v for k, v in batch.items()}
-    opts = {n: torch.optim.AdamW(p.parameters(), lr=1e-5) for n, p in policies.items()}
+    opts = {
+        "stock": torch.optim.AdamW(stock.parameters(), lr=1e-5),
+        "caat": torch.optim.AdamW(caat_policy.parameters(), lr=1e-5),
+    }
+
+    def use(name: str) -> tuple[ACTPolicy, torch.optim.Optimizer]:
+        if name not in modes:
+            return stock, opts["stock"]
+        for field, value in modes[name].items():
+            setattr(caat_policy.config, field, value)
+        return caat_policy, opts["caat"]
 
     def train_step(name):
-        p = policies[name]
+        p, opt = use(name)
         p.train()
         loss, _ = p.forward(batch)
-        opts[name].zero_grad()
+        opt.zero_grad()
         loss.backward()
-        opts[name].step()
+        opt.step()
 
     def chunk(name):
-        p = policies[name]
+        p, _ = use(name)
         p.eval()
         p.predict_action_chunk(one)
 
-    results = {n: {"train": [], "chunk": []} for n in policies}
-    for r in range(args.warmup + args.rounds):
-        for name in policies:
-            for kind, fn in (("train", train_step), ("chunk", chunk)):
-                sync(args.device)
-                t0 = time.perf_counter()
-                fn(name)
-                sync(args.device)
-                if r >= args.warmup:
-                    results[name][kind].append(time.perf_counter() - t0)
+    variants = {
+        f"{name} | {kind}": timed(functools.partial(fn, name), functools.partial(sync, args.device))
+        for name in names
+        for kind, fn in (("train", train_step), ("chunk", chunk))
+    }
+    samples = run_interleaved(variants, args.rounds, args.warmup)
+    results = {n: {kind: samples[f"{n} | {kind}"] for kind in ("train", "chunk")} for n in names}
 
     # the masking op alone, on features of the CAAT model's tactile token shape
-    enc = policies["caat_act caat"].model.caat
+    enc = caat_policy.model.caat
     feats_t = torch.randn(
         args.batch, len(TACTILE), enc.tokens_per_sensor, enc.encoder.out_dim, device=args.device
     )

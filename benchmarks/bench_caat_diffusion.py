@@ -1,6 +1,9 @@
 """Benchmark ``caat_diffusion``: training step and ``select_action`` latency, interleaved in one run.
 
-Variants (all measured round-robin, so load changes on a shared machine hit every variant alike):
+Variants (timed once per round in a fresh random order, ``benchmarks/timing.py``, so load changes on a
+shared machine and the state one variant leaves for the next hit every variant alike; fusion
+caat vs concat is one policy object with ``config.fusion`` switched, so both see the same weights, masks and
+token counts):
 - training step (forward + backward + AdamW step) at ``--train-batch`` for fusion caat vs concat;
 - one action chunk through ``select_action`` at batch 1, mid-episode (reference captured, in contact: a
   quarter of each tactile image differs from it), including the per-chunk observation encoding, for
@@ -13,6 +16,7 @@ Usage::
 
     python benchmarks/bench_caat_diffusion.py                 # CPU, 1 thread, default sizes
     python benchmarks/bench_caat_diffusion.py --device cuda --threads 4
+    python benchmarks/bench_caat_diffusion.py --paper --device cuda   # paper sizes (benchmarks/gpu_benchmarks.sh)
     python benchmarks/bench_caat_diffusion.py --json out.json
 
 Targets (issue 3): CAAT fusion overhead <= 5% over concat; DDIM-10 chunks >= 8x faster than DDPM-100.
@@ -21,6 +25,7 @@ Targets (issue 3): CAAT fusion overhead <= 5% over concat; DDIM-10 chunks >= 8x 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -32,6 +37,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch  # noqa: E402
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.utils.constants import ACTION  # noqa: E402
+from timing import run_interleaved  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY
@@ -65,6 +71,7 @@ def make_config(args: argparse.Namespace, fusion: str) -> CAATDiffusionConfig:
         use_group_norm=True,
         tactile_image_size=(args.tactile_size, args.tactile_size),
         tactile_patch_size=8,
+        tactile_token_grid=tuple(args.tactile_token_grid) if args.tactile_token_grid else None,
         tactile_encoder_dim=args.dim_model,
         device=args.device,
         push_to_hub=False,
@@ -125,32 +132,50 @@ def main() -> None:
     parser.add_argument("--tactile-size", type=int, default=64)
     parser.add_argument("--state-dim", type=int, default=7)
     parser.add_argument("--action-dim", type=int, default=7)
+    parser.add_argument(
+        "--tactile-token-grid", type=int, nargs=2, default=None, help="pool tactile tokens to this grid"
+    )
+    parser.add_argument(
+        "--paper",
+        action="store_true",
+        help="sizes of configs/caat_diffusion_paper.json: width 256, 8 layers, tactile 256^2 pooled to 16x16",
+    )
     parser.add_argument("--json", default=None, help="also write the results here")
     args = parser.parse_args()
+    if args.paper:
+        args.dim_model, args.n_layers, args.tactile_size, args.tactile_token_grid = 256, 8, 256, [16, 16]
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
 
-    policies, optimizers = {}, {}
-    for fusion in ("caat", "concat"):
-        torch.manual_seed(0)
-        policy = CAATDiffusionPolicy(make_config(args, fusion)).to(device)
-        policies[fusion] = policy
-        optimizers[fusion] = torch.optim.AdamW(policy.get_optim_params(), lr=1e-5, weight_decay=1e-4)
-    params = sum(p.numel() for p in policies["caat"].parameters())
+    # One policy, one optimizer: fusion caat vs concat is a switch of `config.fusion` on the same object
+    # (the readout reads it at every call), so both variants always run with the same weights and hence
+    # the same Dynamic Tactile Masking decisions and token counts.
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(make_config(args, "caat")).to(device)
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-5, weight_decay=1e-4)
+    params = sum(p.numel() for p in policy.parameters())
     batch = train_batch(args, device)
     obs_reference, obs = observations(args, device)
-    for policy in policies.values():
-        # Start an episode: the first observation (no contact) becomes the tactile reference.
-        policy.eval()
-        policy.reset()
-        policy.select_action(obs_reference)
+    # Start an episode: the first observation (no contact) becomes the tactile reference.
+    policy.eval()
+    policy.reset()
+    policy.select_action(obs_reference)
+
+    @contextlib.contextmanager
+    def fusion_mode(fusion: str):
+        policy.config.fusion = fusion
+        try:
+            yield
+        finally:
+            policy.config.fusion = "caat"
 
     def denoise_only(scheduler: str, steps: int) -> float:
         """The stock sampling loop alone, on observation tokens encoded beforehand (fresh prefix cache)."""
-        policy, model = policies["caat"], policies["caat"].diffusion
+        model = policy.diffusion
         policy.eval()
         policy.config.inference_scheduler_type, policy.config.num_inference_steps = scheduler, steps
         stacked = {k: torch.stack(list(q), dim=1) for k, q in policy._queues.items() if k != ACTION and q}
+        stacked[TACTILE_PREPARED_KEY] = torch.tensor(True)  # queued frames were prepared on the way in
         with torch.no_grad():
             ctx = model._prepare_global_conditioning(policy._gather(stacked)[0])
             sync(device)
@@ -162,29 +187,29 @@ def main() -> None:
         return time.perf_counter() - start
 
     def train_step(fusion: str) -> float:
-        policy, opt = policies[fusion], optimizers[fusion]
         policy.train()
-        sync(device)
-        start = time.perf_counter()
-        loss, _ = policy.forward(batch)
-        loss.backward()
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        sync(device)
+        with fusion_mode(fusion):
+            sync(device)
+            start = time.perf_counter()
+            loss, _ = policy.forward(batch)
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            sync(device)
         return time.perf_counter() - start
 
     def chunk(fusion: str, scheduler: str, steps: int, cache: bool = True) -> float:
-        policy = policies[fusion]
         policy.eval()
         policy.config.inference_scheduler_type = scheduler
         policy.config.num_inference_steps = steps
         policy.config.cache_observation_tokens = cache
         policy._queues[ACTION].clear()  # mid-episode: the next call computes a whole chunk
-        sync(device)
-        start = time.perf_counter()
-        policy.select_action(obs)
-        sync(device)
-        elapsed = time.perf_counter() - start
+        with fusion_mode(fusion):
+            sync(device)
+            start = time.perf_counter()
+            policy.select_action(obs)
+            sync(device)
+            elapsed = time.perf_counter() - start
         policy.config.cache_observation_tokens = True
         return elapsed
 
@@ -199,13 +224,7 @@ def main() -> None:
         "denoising loop only, caat DDPM-100": lambda: denoise_only("DDPM", 100),
         "denoising loop only, caat DDIM-10": lambda: denoise_only("DDIM", 10),
     }
-    for _ in range(args.warmup):
-        for fn in variants.values():
-            fn()
-    samples: dict[str, list[float]] = {name: [] for name in variants}
-    for _ in range(args.rounds):
-        for name, fn in variants.items():
-            samples[name].append(fn())
+    samples = run_interleaved(variants, args.rounds, args.warmup)
     median = {name: statistics.median(v) * 1000 for name, v in samples.items()}
 
     def ratio(a: str, b: str) -> float:
@@ -228,7 +247,7 @@ def main() -> None:
     print(f"# caat_diffusion benchmark ({machine}; device {device}, {args.threads} thread(s))")
     print(
         f"# model: dim {args.dim_model}, {args.n_layers} layers, camera {args.camera_size}^2, 2 tactile "
-        f"{args.tactile_size}^2 (patch 8), n_obs 2, horizon 10; {params / 1e6:.1f}M params; "
+        f"{args.tactile_size}^2 (patch 8, token grid {args.tactile_token_grid or 'unpooled'}), n_obs 2, horizon 10; {params / 1e6:.1f}M params; "
         f"train batch {args.train_batch}; {args.rounds} interleaved rounds, medians"
     )
     print("| variant | median ms | min ms |")

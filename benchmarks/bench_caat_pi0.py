@@ -1,8 +1,9 @@
 """Cost of CAAT in caat_pi0: training step and chunk-prediction latency vs stock pi0, interleaved.
 
 Stock ``pi0`` and ``caat_pi0`` share the same backbone weights (the stock state dict is loaded into
-caat_pi0, as a warm start does). Variants, timed round-robin (one repetition of each per round, so drift
-and background load hit all of them alike):
+caat_pi0, as a warm start does). Variants, timed once per round in a fresh random order
+(``benchmarks/timing.py``, so drift, background load and the state one variant leaves for the next hit all
+of them alike):
 
   pi0 (stock, cameras only) | caat_pi0 fusion=caat | caat_pi0 fusion=concat | tactile tokenizer alone
 
@@ -24,6 +25,7 @@ between stock pi0 and caat_pi0 at warm start (blends at 0) for sampled actions a
 from __future__ import annotations
 
 import argparse
+import functools
 import platform
 import statistics
 import time
@@ -33,6 +35,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+from timing import run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
@@ -223,18 +226,20 @@ def main() -> None:
         for what, fn in (("fwd+bwd", fwd_bwd), ("train", train_step), ("chunk", chunk))
         for n in policies
     ]
+
+    def tokenize_single(_: str) -> None:
+        with torch.no_grad():
+            inputs = policies["caat_pi0 caat"].gather_tactile(single)
+            caat_model.caat.tokenize(inputs.tactile, inputs.reference)
+
     jobs.append(("tactile tokenizer fwd+bwd", tokenize, ""))
-    times: dict[str, list[float]] = {label: [] for label, _, _ in jobs}
-    for r in range(args.warmup + args.rounds):
-        for label, fn, name in jobs:
-            sync(args.device)
-            start = time.perf_counter()
-            fn(name)
-            sync(args.device)
-            if r >= args.warmup:
-                times[label].append((time.perf_counter() - start) * 1e3)
-        for o in optimizers.values():
-            o.zero_grad(set_to_none=True)
+    jobs.append(("tactile tokenizer B=1 fwd", tokenize_single, ""))
+    variants = {
+        label: timed(functools.partial(fn, name), functools.partial(sync, args.device))
+        for label, fn, name in jobs
+    }
+    samples = run_interleaved(variants, args.rounds, args.warmup)
+    times = {label: [t * 1e3 for t in v] for label, v in samples.items()}
 
     # On a shared machine the minimum is the least disturbed estimate; the median shows the spread.
     best = {k: min(v) for k, v in times.items()}
@@ -266,7 +271,10 @@ def main() -> None:
             f"| {n} | {cell(f'{n} fwd+bwd')} | {cell(f'{n} train')} | {cell(f'{n} chunk')} "
             f"| {tr / best['pi0 train']:.2f} | {ch / best['pi0 chunk']:.2f} |"
         )
-    print(f"| tactile tokenizer alone (fwd+bwd) | {cell('tactile tokenizer fwd+bwd')} | | | | |")
+    print(
+        f"| tactile tokenizer alone | {cell('tactile tokenizer fwd+bwd')} | | "
+        f"{cell('tactile tokenizer B=1 fwd')} (forward) | | |"
+    )
     caat, concat, stock_fb = (
         best["caat_pi0 caat fwd+bwd"],
         best["caat_pi0 concat fwd+bwd"],
@@ -275,6 +283,11 @@ def main() -> None:
     print(
         f"\nfwd+bwd cost split: tactile tokens (concat - pi0) {concat - stock_fb:+.1f} ms, of which the tokenizer "
         f"{best['tactile tokenizer fwd+bwd']:.1f} ms; grouped readout (caat - concat) {caat - concat:+.1f} ms."
+    )
+    caat, concat, stock_ch = (best[f"{n} chunk"] for n in ("caat_pi0 caat", "caat_pi0 concat", "pi0"))
+    print(
+        f"chunk cost split: tactile tokens (concat - pi0) {concat - stock_ch:+.1f} ms, of which the tokenizer "
+        f"{best['tactile tokenizer B=1 fwd']:.1f} ms; grouped readout (caat - concat) {caat - concat:+.1f} ms."
     )
 
 

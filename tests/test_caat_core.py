@@ -20,8 +20,10 @@ from lerobot_caat.core.fusion import (
     ContactScaling,
     ModalityGate,
     ModalityLayout,
+    attention_projections,
     group_scales,
     partitioned_attention,
+    projected_attention,
 )
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.core.tactile_encoder import TactileEncoder
@@ -129,6 +131,29 @@ def test_partitioned_attention_is_a_separate_softmax_per_group():
     # each group's weights sum to its scale, per query
     for (_, a, b), s in zip(layout.groups, scales, strict=True):
         torch.testing.assert_close(weights[..., a:b].sum(-1), s[:, None].expand(2, 3))
+
+
+def test_projected_attention_without_layout_is_plain_multihead_attention():
+    torch.manual_seed(0)
+    mha = nn.MultiheadAttention(8, 2, batch_first=True).eval()
+    query, context = torch.randn(2, 3, 8), torch.randn(2, 7, 8)
+    kpm = torch.zeros(2, 7, dtype=torch.bool)
+    kpm[1, 4:] = True
+    expected, expected_weights = mha(query, context, context, key_padding_mask=kpm)
+    (q,) = attention_projections(mha, query, "q")
+    k, v = attention_projections(mha, context, "kv")
+    out, _ = projected_attention(mha, q, k, v, None, None, key_padding_mask=kpm)
+    torch.testing.assert_close(out, expected, atol=1e-6, rtol=1e-5)
+    out, weights = projected_attention(mha, q, k, v, None, None, key_padding_mask=kpm, need_weights=True)
+    torch.testing.assert_close(out, expected, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(weights, expected_weights, atol=1e-6, rtol=1e-5)
+    # one packed projection == the parts one at a time
+    (k_alone,) = attention_projections(mha, context, "k")
+    q_all, k_all, _ = attention_projections(mha, context, "qkv")
+    torch.testing.assert_close(k_alone, k, atol=1e-6, rtol=0)
+    torch.testing.assert_close(k_all, k, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="'qv'"):
+        attention_projections(mha, context, "qv")
 
 
 def test_fully_masked_group_contributes_exactly_zero():

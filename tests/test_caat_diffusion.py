@@ -24,6 +24,7 @@ from lerobot_caat.core.constants import TACTILE_PREPARED_KEY  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import (  # noqa: E402
     CAATDiffusionPolicy,
+    DenoiserLayer,
     TransformerDenoiser,
 )
 
@@ -362,19 +363,19 @@ def test_observation_tokens_encoded_once_per_chunk_and_cache_is_exact(fusion):
     noise = torch.randn(2, 10, ACTION_DIM)
     counts = {"obs": 0, "prefix": 0}
     original_prepare = policy.diffusion._prepare_global_conditioning
-    original_states = TransformerDenoiser.observation_states
+    original_states = TransformerDenoiser.observation_cache
 
     def prepare(b):
         counts["obs"] += 1
         return original_prepare(b)
 
     def states(self, ctx):
-        if ctx.layer_states is None or not self.config.cache_observation_tokens:
+        if ctx.prefix_cache is None or not self.config.cache_observation_tokens:
             counts["prefix"] += 1
         return original_states(self, ctx)
 
     policy.diffusion._prepare_global_conditioning = prepare
-    TransformerDenoiser.observation_states = states
+    TransformerDenoiser.observation_cache = states
     try:
         torch.manual_seed(0)
         cached = policy.predict_action_chunk(batch, noise=noise)
@@ -384,7 +385,7 @@ def test_observation_tokens_encoded_once_per_chunk_and_cache_is_exact(fusion):
         uncached = policy.predict_action_chunk(batch, noise=noise)
         assert counts == {"obs": 2, "prefix": 9}
     finally:
-        TransformerDenoiser.observation_states = original_states
+        TransformerDenoiser.observation_cache = original_states
     torch.testing.assert_close(cached, uncached, rtol=0, atol=1e-6)
 
 
@@ -416,6 +417,36 @@ def test_dropping_masked_tactile_tokens_is_exact(fusion, contact):
     torch.testing.assert_close(outputs[0], outputs[1], rtol=1e-5, atol=1e-5)
 
 
+def test_denoiser_layer_streams_equal_a_pre_norm_block_on_its_multihead_attention():
+    """Prefix and suffix streams (projected keys/values cached) == the block with nn.MultiheadAttention."""
+    torch.manual_seed(0)
+    layer = DenoiserLayer(tiny_config()).eval()
+    prefix, suffix = torch.randn(2, 5, 32), torch.randn(2, 3, 32)
+    prefix_mask = torch.zeros(2, 5, dtype=torch.bool)
+    prefix_mask[1, 3:] = True  # masked tactile tokens of sample 1
+    full_mask = torch.cat([prefix_mask, torch.zeros(2, 3, dtype=torch.bool)], dim=1)
+
+    def block(x, keys, mask):
+        attended = layer.self_attn(layer.norm1(x), keys, keys, key_padding_mask=mask, need_weights=False)[0]
+        return layer.residual(x, attended)
+
+    kv, next_prefix = layer.forward_prefix(prefix, prefix_mask)
+    torch.testing.assert_close(
+        next_prefix, block(prefix, layer.norm1(prefix), prefix_mask), atol=1e-6, rtol=1e-5
+    )
+    keys = torch.cat([layer.norm1(prefix), layer.norm1(suffix)], dim=1)
+    torch.testing.assert_close(
+        layer.forward_suffix(suffix, kv, full_mask), block(suffix, keys, full_mask), atol=1e-6, rtol=1e-5
+    )
+    joint = torch.cat([prefix, suffix], dim=1)
+    torch.testing.assert_close(
+        layer.forward_joint(joint, full_mask),
+        block(joint, layer.norm1(joint), full_mask),
+        atol=1e-6,
+        rtol=1e-5,
+    )
+
+
 def test_observation_states_do_not_depend_on_noisy_actions():
     """With the default pattern the observation stream never attends to time/action tokens."""
     torch.manual_seed(0)
@@ -426,10 +457,14 @@ def test_observation_states_do_not_depend_on_noisy_actions():
     ctx = policy.diffusion._prepare_global_conditioning(inputs_batch)
     denoiser = policy.diffusion.denoiser
     denoiser(torch.randn(2, 10, ACTION_DIM), torch.tensor([1, 5]), ctx)
-    first = [s.clone() for s in ctx.layer_states]
-    ctx.layer_states = None
+
+    def flat(cache):
+        return [t for kv in [*cache.layer_kv, cache.memory_kv] for t in kv]
+
+    first = [t.clone() for t in flat(ctx.prefix_cache)]
+    ctx.prefix_cache = None
     denoiser(torch.randn(2, 10, ACTION_DIM), torch.tensor([7, 0]), ctx)
-    for a, b in zip(first, ctx.layer_states, strict=True):
+    for a, b in zip(first, flat(ctx.prefix_cache), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 

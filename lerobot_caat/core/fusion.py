@@ -5,7 +5,9 @@ and sums the per-group readouts with weights gamma: ``gamma_v(z) r_v + gamma_tau
 Each readout ``softmax_g(Q K_g^T) V_g`` is a fused scaled-dot-product attention over the group's keys, so
 the groups together cost what one attention over all keys costs; the weighted sum goes through the
 attention's output projection once. The projections are those of an existing ``nn.MultiheadAttention``, so
-checkpoints keep the backbone's parameter names.
+checkpoints keep the backbone's parameter names. :func:`projected_attention` is the same on keys/values
+projected beforehand (:func:`attention_projections`), so a caller can project a fixed context once and
+reuse it across many queries.
 """
 
 from __future__ import annotations
@@ -93,6 +95,25 @@ def group_scales(layout: ModalityLayout, gamma_v: Tensor, gamma_tau: Tensor) -> 
     return [by_group[g] for g, _, _ in layout.groups]
 
 
+def attention_projections(attn: nn.MultiheadAttention, x: Tensor, parts: str) -> list[Tensor]:
+    """Batch-first ``x`` (B, L, D) through ``attn``'s in-projections, one matmul for all ``parts``.
+
+    ``parts`` is a contiguous run of ``"qkv"`` (``"q"``, ``"kv"``, ``"qkv"``, ...). Returns one
+    (B, heads, L, head_dim) tensor per part. Keys and values projected once can be reused by many queries
+    (the prefix cache of ``caat_diffusion``'s denoising loop).
+    """
+    start = "qkv".find(parts)
+    if not parts or start < 0:
+        raise ValueError(f"`parts` must be a contiguous run of 'qkv', got {parts!r}.")
+    dim, heads = attn.embed_dim, attn.num_heads
+    rows = slice(start * dim, (start + len(parts)) * dim)
+    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[rows]
+    projected = F.linear(x, attn.in_proj_weight[rows], bias)
+    bsz, length = x.shape[:2]
+    heads_first = projected.reshape(bsz, length, len(parts), heads, dim // heads).permute(2, 0, 3, 1, 4)
+    return list(heads_first.unbind(0))
+
+
 def partitioned_attention(
     attn: nn.MultiheadAttention,
     query: Tensor,
@@ -119,15 +140,44 @@ def partitioned_attention(
         output (Lq, B, D) and, if ``need_weights``, head-averaged weights (B, Lq, Lk) (each group's block
         is its softmax times its scale; a group with every key masked has all-zero weights).
     """
-    lq, bsz, dim = query.shape
-    heads = attn.num_heads
-    head_dim = dim // heads
-    w_q, w_k, w_v = attn.in_proj_weight.chunk(3)
-    b_q, b_k, b_v = attn.in_proj_bias.chunk(3) if attn.in_proj_bias is not None else (None, None, None)
-    # (B, heads, L, head_dim)
-    q = F.linear(query, w_q, b_q).reshape(lq, bsz, heads, head_dim).permute(1, 2, 0, 3)
-    k = F.linear(key, w_k, b_k).reshape(-1, bsz, heads, head_dim).permute(1, 2, 0, 3)
-    v = F.linear(value, w_v, b_v).reshape(-1, bsz, heads, head_dim).permute(1, 2, 0, 3)
+    (q,) = attention_projections(attn, query.transpose(0, 1), "q")
+    if key is value:
+        k, v = attention_projections(attn, key.transpose(0, 1), "kv")
+    else:
+        (k,) = attention_projections(attn, key.transpose(0, 1), "k")
+        (v,) = attention_projections(attn, value.transpose(0, 1), "v")
+    out, weights = projected_attention(
+        attn, q, k, v, layout, scales, key_padding_mask, need_weights, masked_groups
+    )
+    return out.transpose(0, 1), weights
+
+
+def projected_attention(
+    attn: nn.MultiheadAttention,
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    layout: ModalityLayout | None,
+    scales: list[Tensor] | None,
+    key_padding_mask: Tensor | None = None,
+    need_weights: bool = False,
+    masked_groups: tuple[int, ...] | None = None,
+) -> tuple[Tensor, Tensor | None]:
+    """:func:`partitioned_attention` on projected heads (:func:`attention_projections`), batch first.
+
+    Args:
+        q: (B, heads, Lq, head_dim); k, v: (B, heads, Lk, head_dim).
+        layout, scales: as for :func:`partitioned_attention`; ``layout=None`` is plain attention (one
+            softmax over every key, ``scales`` unused), the concat/gate readout.
+        key_padding_mask, need_weights, masked_groups: as for :func:`partitioned_attention`.
+    Returns:
+        output (B, Lq, D) after ``attn``'s output projection, and the weights if ``need_weights``.
+    """
+    bsz, heads, lq, head_dim = q.shape
+    plain = layout is None
+    if plain:
+        layout = ModalityLayout([(-1, 0, k.shape[2])])
+        scales, masked_groups = [q.new_ones(bsz)], None
     dropout = attn.dropout if attn.training else 0.0
     out = 0.0
     blocks = []
@@ -150,13 +200,12 @@ def partitioned_attention(
             readout = F.dropout(block, p=dropout, training=attn.training) @ v[:, :, start:stop]
         else:
             # r_g = softmax_g(Q K_g^T) V_g on the fused kernel, then scaled: one attention per group.
-            readout = (
-                F.scaled_dot_product_attention(
-                    q, k[:, :, start:stop], v[:, :, start:stop], attn_mask=allowed, dropout_p=dropout
-                )
-                * scale[:, None, None, None]
+            readout = F.scaled_dot_product_attention(
+                q, k[:, :, start:stop], v[:, :, start:stop], attn_mask=allowed, dropout_p=dropout
             )
+            if not plain or allowed is not None:
+                readout = readout * scale[:, None, None, None]
         out = out + readout
-    out = out.permute(2, 0, 1, 3).reshape(lq, bsz, dim)
+    out = out.transpose(1, 2).reshape(bsz, lq, heads * head_dim)
     out = F.linear(out, attn.out_proj.weight, attn.out_proj.bias)
     return out, (torch.cat(blocks, dim=-1).mean(dim=1) if need_weights else None)

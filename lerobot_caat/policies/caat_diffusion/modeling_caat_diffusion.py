@@ -20,10 +20,11 @@ the noise (or sample).
 
 Caching (``obs_attends_to_actions=False``, the default): observation tokens attend only to observation
 tokens, so their states in every layer are independent of the noise level and the noisy actions. They
-are computed once per action chunk (at the first denoising step) and reused by every later step, which
-then only runs the ``1 + horizon`` time/action tokens. Training uses the same attention pattern, so the
-cache is exact. With ``obs_attends_to_actions=True`` the attention is fully bidirectional and everything
-is recomputed at every denoising step.
+are computed once per action chunk (at the first denoising step), and their projected keys/values per
+layer (:class:`PrefixCache`) are reused by every later step, which then only projects and runs the
+``1 + horizon`` time/action tokens. Training uses the same attention pattern, so the cache is exact.
+With ``obs_attends_to_actions=True`` the attention is fully bidirectional and everything is recomputed
+at every denoising step.
 """
 
 from __future__ import annotations
@@ -55,7 +56,12 @@ from lerobot_caat.core.constants import (
     TACTILE_PREPARED_KEY,
     reference_key,
 )
-from lerobot_caat.core.fusion import ModalityLayout, group_scales, partitioned_attention
+from lerobot_caat.core.fusion import (
+    ModalityLayout,
+    attention_projections,
+    group_scales,
+    projected_attention,
+)
 from lerobot_caat.core.policy_mixin import CAATPolicyMixin, TactileInputs
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens, sincos_2d
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig
@@ -63,6 +69,16 @@ from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CA
 # Private batch keys through which the policy hands CAAT inputs to the model.
 CAAT_INPUTS = "caat.inputs"
 CAAT_RECORD = "caat.record"
+
+
+@dataclass
+class PrefixCache:
+    """What every denoising step of one chunk reuses: the observation tokens' projected keys and values."""
+
+    # Per joint layer: (keys, values), each (B, heads, Lp, head_dim).
+    layer_kv: list[tuple[Tensor, Tensor]]
+    # The readout's keys/values of the final (normalised) observation states.
+    memory_kv: tuple[Tensor, Tensor]
 
 
 @dataclass
@@ -79,9 +95,8 @@ class ObservationContext:
     key_padding_mask: Tensor | None
     # Per-group (B,) readout scales for fusion="caat" (proprio, camera, tactile), else None.
     scales: list[Tensor] | None
-    # Per-layer normalised observation states (the keys/values of that layer), filled lazily and reused
-    # across the denoising steps of one chunk; the last entry is the final observation state.
-    layer_states: list[Tensor] | None = None
+    # Projected observation keys/values, filled at the first denoising step and reused by the later ones.
+    prefix_cache: PrefixCache | None = None
     # When set, the readout writes its weights (last denoising step) and layout here.
     record: dict | None = field(default=None)
 
@@ -132,14 +147,12 @@ class CameraTokenEncoder(DiffusionRgbEncoder):
         return features.flatten(2).transpose(1, 2) + self.grid_pos.to(features.dtype)
 
 
-class DenoiserLayer(nn.Module):
-    """Pre-norm transformer block run as observation (prefix) and time/action (suffix) streams."""
+class FeedForwardBlock(nn.Module):
+    """Pre-norm feed-forward with the residual; attention output comes from the caller."""
 
     def __init__(self, config: CAATDiffusionConfig):
         super().__init__()
         dim = config.dim_model
-        self.self_attn = nn.MultiheadAttention(dim, config.n_heads, dropout=config.dropout, batch_first=True)
-        self.norm1 = nn.LayerNorm(dim)
         self.norm2 = nn.LayerNorm(dim)
         self.linear1 = nn.Linear(dim, config.dim_feedforward)
         self.linear2 = nn.Linear(config.dim_feedforward, dim)
@@ -148,75 +161,84 @@ class DenoiserLayer(nn.Module):
         self.dropout2 = nn.Dropout(config.dropout)
         self.activation = F.gelu if config.feedforward_activation == "gelu" else F.relu
 
-    def _attend(self, x: Tensor, normed: Tensor, keys: Tensor, key_padding_mask: Tensor | None) -> Tensor:
-        out = self.self_attn(normed, keys, keys, key_padding_mask=key_padding_mask, need_weights=False)[0]
-        x = x + self.dropout1(out)
+    def residual(self, x: Tensor, attended: Tensor) -> Tensor:
+        x = x + self.dropout1(attended)
         return x + self.dropout2(self.linear2(self.dropout(self.activation(self.linear1(self.norm2(x))))))
 
-    def forward_prefix(self, prefix: Tensor, key_padding_mask: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Observation tokens attend to observation tokens. Returns (this layer's keys, next prefix)."""
-        normed = self.norm1(prefix)
-        return normed, self._attend(prefix, normed, normed, key_padding_mask)
 
-    def forward_suffix(self, suffix: Tensor, prefix_keys: Tensor, key_padding_mask: Tensor | None) -> Tensor:
-        """Time/action tokens attend to [observation keys of this layer, time/action tokens]."""
-        normed = self.norm1(suffix)
-        keys = torch.cat([prefix_keys, normed], dim=1)
-        return self._attend(suffix, normed, keys, key_padding_mask)
+class DenoiserLayer(FeedForwardBlock):
+    """Pre-norm transformer block run as observation (prefix) and time/action (suffix) streams.
+
+    Attention runs on the projections of ``self_attn`` (an ``nn.MultiheadAttention``, for its parameter
+    names) through the core's :func:`projected_attention`, so the observation keys/values of a layer are
+    projected once per chunk and every denoising step only projects its own ``1 + horizon`` tokens.
+    """
+
+    def __init__(self, config: CAATDiffusionConfig):
+        super().__init__(config)
+        self.self_attn = nn.MultiheadAttention(
+            config.dim_model, config.n_heads, dropout=config.dropout, batch_first=True
+        )
+        self.norm1 = nn.LayerNorm(config.dim_model)
+
+    def _attend(self, q: Tensor, k: Tensor, v: Tensor, key_padding_mask: Tensor | None) -> Tensor:
+        return projected_attention(self.self_attn, q, k, v, None, None, key_padding_mask)[0]
+
+    def forward_prefix(
+        self, prefix: Tensor, key_padding_mask: Tensor | None
+    ) -> tuple[tuple[Tensor, Tensor], Tensor]:
+        """Observation tokens attend to observation tokens. Returns (this layer's keys/values, next prefix)."""
+        q, k, v = attention_projections(self.self_attn, self.norm1(prefix), "qkv")
+        return (k, v), self.residual(prefix, self._attend(q, k, v, key_padding_mask))
+
+    def forward_suffix(
+        self, suffix: Tensor, prefix_kv: tuple[Tensor, Tensor], key_padding_mask: Tensor | None
+    ) -> Tensor:
+        """Time/action tokens attend to [observation keys/values of this layer, time/action tokens]."""
+        q, k, v = attention_projections(self.self_attn, self.norm1(suffix), "qkv")
+        k, v = torch.cat([prefix_kv[0], k], dim=2), torch.cat([prefix_kv[1], v], dim=2)
+        return self.residual(suffix, self._attend(q, k, v, key_padding_mask))
 
     def forward_joint(self, x: Tensor, key_padding_mask: Tensor | None) -> Tensor:
         """Full bidirectional attention over the whole sequence."""
-        normed = self.norm1(x)
-        return self._attend(x, normed, normed, key_padding_mask)
+        q, k, v = attention_projections(self.self_attn, self.norm1(x), "qkv")
+        return self.residual(x, self._attend(q, k, v, key_padding_mask))
 
 
-class ReadoutBlock(nn.Module):
+class ReadoutBlock(FeedForwardBlock):
     """Action tokens read the observation: CAAT partitioned readout or plain attention, then a feed-forward."""
 
     def __init__(self, config: CAATDiffusionConfig):
-        super().__init__()
-        dim = config.dim_model
-        # Sequence-first, as `partitioned_attention` expects.
-        self.multihead_attn = nn.MultiheadAttention(dim, config.n_heads, dropout=config.dropout)
-        self.norm1 = nn.LayerNorm(dim)
-        self.norm2 = nn.LayerNorm(dim)
-        self.linear1 = nn.Linear(dim, config.dim_feedforward)
-        self.linear2 = nn.Linear(config.dim_feedforward, dim)
-        self.dropout = nn.Dropout(config.dropout)
-        self.dropout1 = nn.Dropout(config.dropout)
-        self.dropout2 = nn.Dropout(config.dropout)
-        self.activation = F.gelu if config.feedforward_activation == "gelu" else F.relu
+        super().__init__(config)
+        self.multihead_attn = nn.MultiheadAttention(config.dim_model, config.n_heads, dropout=config.dropout)
+        self.norm1 = nn.LayerNorm(config.dim_model)
+
+    def project_keys(self, keys: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, L, D) readout keys -> their projected keys and values (B, heads, L, head_dim)."""
+        k, v = attention_projections(self.multihead_attn, keys, "kv")
+        return k, v
 
     def forward(
         self,
         actions: Tensor,
-        memory: Tensor,
+        key_value: tuple[Tensor, Tensor],
         layout: ModalityLayout,
         scales: list[Tensor] | None,
         key_padding_mask: Tensor | None,
         need_weights: bool = False,
     ) -> tuple[Tensor, Tensor | None]:
-        query = self.norm1(actions).transpose(0, 1)
-        memory = memory.transpose(0, 1)
-        if scales is not None:
-            out, weights = partitioned_attention(
-                self.multihead_attn,
-                query,
-                memory,
-                memory,
-                layout,
-                scales,
-                key_padding_mask,
-                need_weights,
-                masked_groups=(GROUP_TACTILE,),  # only tactile keys are ever masked
-            )
-        else:
-            out, weights = self.multihead_attn(
-                query, memory, memory, key_padding_mask=key_padding_mask, need_weights=need_weights
-            )
-        x = actions + self.dropout1(out.transpose(0, 1))
-        x = x + self.dropout2(self.linear2(self.dropout(self.activation(self.linear1(self.norm2(x))))))
-        return x, weights
+        (q,) = attention_projections(self.multihead_attn, self.norm1(actions), "q")
+        out, weights = projected_attention(
+            self.multihead_attn,
+            q,
+            *key_value,
+            layout if scales is not None else None,  # no scales: one softmax over all keys (concat, gate)
+            scales,
+            key_padding_mask,
+            need_weights,
+            masked_groups=(GROUP_TACTILE,),  # only tactile keys are ever masked
+        )
+        return self.residual(actions, out), weights
 
 
 class TransformerDenoiser(nn.Module):
@@ -244,17 +266,16 @@ class TransformerDenoiser(nn.Module):
         self.norm_out = nn.LayerNorm(dim)
         self.head = nn.Linear(dim, action_dim)
 
-    def observation_states(self, ctx: ObservationContext) -> list[Tensor]:
-        """Per-layer normalised observation keys plus the final observation state (cached on ``ctx``)."""
-        if ctx.layer_states is not None and self.config.cache_observation_tokens:
-            return ctx.layer_states
-        states, prefix = [], ctx.tokens
+    def observation_cache(self, ctx: ObservationContext) -> PrefixCache:
+        """Per-layer observation keys/values and the readout's memory keys/values (cached on ``ctx``)."""
+        if ctx.prefix_cache is not None and self.config.cache_observation_tokens:
+            return ctx.prefix_cache
+        layer_kv, prefix = [], ctx.tokens
         for layer in self.layers:
-            keys, prefix = layer.forward_prefix(prefix, ctx.key_padding_mask)
-            states.append(keys)
-        states.append(self.norm_memory(prefix))
-        ctx.layer_states = states
-        return states
+            kv, prefix = layer.forward_prefix(prefix, ctx.key_padding_mask)
+            layer_kv.append(kv)
+        ctx.prefix_cache = PrefixCache(layer_kv, self.readout.project_keys(self.norm_memory(prefix)))
+        return ctx.prefix_cache
 
     def forward(self, sample: Tensor, timestep: Tensor, global_cond: ObservationContext) -> Tensor:
         ctx = global_cond
@@ -270,22 +291,26 @@ class TransformerDenoiser(nn.Module):
             x = torch.cat([ctx.tokens, suffix], dim=1)
             for layer in self.layers:
                 x = layer.forward_joint(x, full_mask)
-            memory, suffix = self.norm_memory(x[:, :n_tokens]), x[:, n_tokens:]
+            memory_k, memory_v = self.readout.project_keys(self.norm_memory(x[:, :n_tokens]))
+            suffix = x[:, n_tokens:]
         else:
-            states = self.observation_states(ctx)
-            for layer, keys in zip(self.layers, states[:-1], strict=True):
-                suffix = layer.forward_suffix(suffix, keys, full_mask)
-            memory = states[-1]
+            cache = self.observation_cache(ctx)
+            for layer, kv in zip(self.layers, cache.layer_kv, strict=True):
+                suffix = layer.forward_suffix(suffix, kv, full_mask)
+            memory_k, memory_v = cache.memory_kv
         suffix = self.norm_suffix(suffix)
         time, actions = suffix[:, :1], suffix[:, 1:]
 
         # Readout keys: [proprio tokens, time token | camera tokens | tactile tokens].
         n_prop, n_cam = ctx.n_proprio, ctx.n_camera
-        keys = torch.cat([memory[:, :n_prop], time, memory[:, n_prop:]], dim=1)
+        time_k, time_v = self.readout.project_keys(time)
+        keys = torch.cat([memory_k[:, :, :n_prop], time_k, memory_k[:, :, n_prop:]], dim=2)
+        values = torch.cat([memory_v[:, :, :n_prop], time_v, memory_v[:, :, n_prop:]], dim=2)
+        n_keys = keys.shape[2]
         groups = [
             (GROUP_PROPRIO, 0, n_prop + 1),
             (GROUP_CAMERA, n_prop + 1, n_prop + 1 + n_cam),
-            (GROUP_TACTILE, n_prop + 1 + n_cam, keys.shape[1]),
+            (GROUP_TACTILE, n_prop + 1 + n_cam, n_keys),
         ]
         # An empty group (no camera, or no tactile token kept after dropping) reads nothing: leave it out.
         present = [i for i, (_, start, stop) in enumerate(groups) if stop > start]
@@ -295,7 +320,9 @@ class TransformerDenoiser(nn.Module):
         if mask is not None:
             readout_mask = torch.cat([mask[:, :n_prop], mask[:, :1] & False, mask[:, n_prop:]], dim=1)
         record = ctx.record is not None
-        out, weights = self.readout(actions, keys, layout, scales, readout_mask, need_weights=record)
+        out, weights = self.readout(
+            actions, (keys, values), layout, scales, readout_mask, need_weights=record
+        )
         if record:
             ctx.record.update(weights=[weights.detach()], layout=layout)
         return self.head(self.norm_out(out))
