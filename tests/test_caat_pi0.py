@@ -22,7 +22,7 @@ from caat_pi0_test_utils import (  # noqa: E402
 from caat_test_utils import TACTILE_KEYS, run_cli  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401
-from lerobot_caat.core.constants import reference_key  # noqa: E402
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key  # noqa: E402
 from lerobot_caat.policies.caat_pi0.modeling_caat_pi0 import CAATPI0Policy  # noqa: E402
 from lerobot_caat.policies.caat_pi0.processor_caat_pi0 import make_caat_pi0_pre_post_processors  # noqa: E402
 
@@ -312,6 +312,71 @@ def test_presets_parse(preset):
     if preset == "caat_pi0_paper.json":
         assert cfg.peft.method_type == "LORA" and cfg.batch_size == 64 and cfg.policy.optimizer_lr == 1e-5
         assert cfg.policy.is_stock_size
+
+
+def test_paper_preset_runs_at_pi0_size_on_the_meta_device(monkeypatch):
+    """configs/caat_pi0_paper.json at full pi0 size (gemma_2b + gemma_300m + SigLIP So400m, 512 tactile
+    tokens): the stock pi0 state dict loads with exactly the CAAT keys missing, and the training forward, the
+    joint and the KV-cached velocity and sampling all run, shape for shape, with no weights allocated (meta
+    device); the GPU benchmark (benchmarks/gpu_benchmarks.sh) runs the same code with numbers."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.pi0.configuration_pi0 import PI0Config
+    from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+
+    path = Path(__file__).parents[1] / "configs" / "caat_pi0_paper.json"
+    with draccus.config_type("json"):
+        config = draccus.parse(TrainPipelineConfig, str(path), args=["--dataset.repo_id=local/x"]).policy
+    cameras = ["observation.images.front", "observation.images.wrist"]
+    visual, state = FeatureType.VISUAL, FeatureType.STATE
+    config.input_features = {
+        **{k: PolicyFeature(visual, (3, 224, 224)) for k in cameras},
+        **{k: PolicyFeature(visual, (3, 256, 256)) for k in TACTILE_KEYS},
+        "observation.state": PolicyFeature(state, (8,)),
+    }
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    config.device = "cpu"
+    config.__post_init__()
+    stock_config = PI0Config(
+        input_features={k: v for k, v in config.input_features.items() if k not in TACTILE_KEYS},
+        output_features=config.output_features,
+        dtype=config.dtype,
+        device="cpu",
+        push_to_hub=False,
+    )
+    # The policies move themselves to `config.device` in __init__; on the meta device there is nothing to move.
+    monkeypatch.setattr(torch.nn.Module, "to", lambda self, *args, **kwargs: self)
+    with torch.device("meta"):
+        stock = PI0Policy(stock_config)
+        policy = CAATPI0Policy(config)
+    assert sum(p.numel() for p in stock.parameters()) > 3.5e9  # really pi0 size
+    missing, unexpected = policy.load_state_dict(stock.state_dict(), strict=False, assign=True)
+    assert unexpected == [] and missing and all(".caat." in f".{k}" for k in missing)
+    assert policy.model.caat.num_tokens == 512
+
+    b, chunk, dim = 2, config.chunk_size, config.max_action_dim
+    batch = {k: torch.rand(b, 3, 224, 224, device="meta") for k in cameras}
+    for key in TACTILE_KEYS:
+        batch[key] = torch.rand(b, 3, 256, 256, device="meta")
+        batch[reference_key(key)] = torch.rand(b, 3, 256, 256, device="meta")
+    batch["observation.state"] = torch.randn(b, 8, device="meta")
+    batch[LANG_TOKENS] = torch.zeros(b, config.tokenizer_max_length, dtype=torch.long, device="meta")
+    batch[LANG_MASK] = torch.ones(b, config.tokenizer_max_length, dtype=torch.bool, device="meta")
+    batch[TACTILE_PREPARED_KEY] = torch.tensor(True)  # as the caat_tactile_processor step marks it
+    images, img_masks, lang, lang_mask, state_ = model_inputs(policy, batch)
+    noise = torch.randn(b, chunk, dim, device="meta")
+    time_ = torch.rand(b, device="meta")
+    model = policy.model
+    policy.eval()  # as predict_action_chunk does: with gradient checkpointing, train mode has no KV cache
+    with torch.no_grad():
+        losses = model.forward(images, img_masks, lang, lang_mask, state_, noise, noise, time_)
+        assert losses.shape == (b, chunk, dim)
+        joint = model.joint_velocity(images, img_masks, lang, lang_mask, state_, noise, time_)
+        prefix, cache, readout = model.cache_prefix(images, img_masks, lang, lang_mask)
+        cached = model.cached_velocity(state_, prefix, cache, noise, time_, readout)
+        actions = model.sample_actions(images, img_masks, lang, lang_mask, state_, noise=noise)
+    assert joint.shape == cached.shape == actions.shape == (b, chunk, dim)
 
 
 # ------------------------------------------------------------------------------------------------
