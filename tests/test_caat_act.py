@@ -205,6 +205,38 @@ def test_frozen_encoder_encodes_the_reference_once_per_episode():
     assert len(calls) == 2
 
 
+def test_trainable_encoder_reuses_reference_features_until_its_weights_change():
+    """Eval mode: T_ref encoded once per episode; a weight update (optimizer step) re-encodes it."""
+    policy = make_policy(n_action_steps=1)  # patch encoder, trainable
+    assert not policy.model.caat.encoder.frozen
+    calls = []
+    policy.model.caat.encoder.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    policy.eval()
+    policy.select_action(make_batch(1, seed=0))
+    policy.select_action(make_batch(1, seed=1))
+    assert calls == [2, 2, 2]  # current + reference, then the current frames only
+    reused = policy.predict_action_chunk(make_batch(1, seed=2))
+
+    # One optimizer step on the encoder (as training between chunks would): the cache must not be reused.
+    optimizer = torch.optim.SGD(policy.model.caat.encoder.parameters(), lr=0.5)
+    policy.train()
+    loss, _ = policy.forward(make_batch())
+    loss.backward()
+    optimizer.step()
+    policy.eval()
+    calls.clear()
+    after_update = policy.predict_action_chunk(make_batch(1, seed=2))
+    assert calls == [2, 2]  # current frames and the reference again
+    fresh = make_policy(n_action_steps=1)
+    fresh.load_state_dict(policy.state_dict())
+    fresh.eval()
+    fresh._episode_reference.frames = policy._episode_reference.frames.clone()
+    torch.testing.assert_close(
+        after_update, fresh.predict_action_chunk(make_batch(1, seed=2)), rtol=0, atol=0
+    )
+    assert not torch.equal(after_update, reused)
+
+
 def test_training_reference_is_first_frame_of_the_same_episode(tactile_dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

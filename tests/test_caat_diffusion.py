@@ -447,6 +447,36 @@ def test_denoiser_layer_streams_equal_a_pre_norm_block_on_its_multihead_attentio
     )
 
 
+def test_one_reference_for_all_observation_steps_is_encoded_once():
+    """First-frame references are the same for every observation step: encoded for B*S frames, not B*T*S,
+    with tokens identical to encoding every step's copy; at inference once per episode."""
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config())
+    model = policy.diffusion
+    calls = []
+    model.caat.encoder.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    batch = model_batch(3)
+    inputs = policy.gather_tactile(batch)
+    shared = inputs.reference[:, :1].expand_as(inputs.tactile)  # what first-frame references look like
+    inputs.reference = shared
+    deduplicated = model._tactile_tokens(inputs, 3, 2)
+    assert calls == [3 * 2, 3 * 2 * 2]  # the reference once per sample, current frames of every step
+    calls.clear()
+    inputs.reference = shared.contiguous()  # the same values as separate per-step copies
+    per_step = model._tactile_tokens(inputs, 3, 2)
+    assert calls == [3 * 2 * 2, 3 * 2 * 2]
+    assert torch.equal(deduplicated.keep, per_step.keep)
+    for name in ("tokens", "similarity", "contact_logits"):  # equal up to the batch size's float rounding
+        torch.testing.assert_close(getattr(deduplicated, name), getattr(per_step, name), rtol=1e-5, atol=1e-6)
+
+    policy.eval()
+    policy.reset()
+    calls.clear()
+    for step in range(9):  # n_action_steps 8: two chunks in one episode
+        policy.select_action({k: v.unsqueeze(0) for k, v in raw_observation(step).items()})
+    assert calls == [2, 2 * 2, 2 * 2]  # chunk 1: reference once + frames; chunk 2: frames only
+
+
 def test_observation_states_do_not_depend_on_noisy_actions():
     """With the default pattern the observation stream never attends to time/action tokens."""
     torch.manual_seed(0)

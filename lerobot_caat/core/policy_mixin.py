@@ -36,7 +36,7 @@ class TactileInputs:
     tactile: Tensor
     # Same shape as `tactile`: processed no-contact references.
     reference: Tensor
-    # Cached reference encoder features for this episode (inference with a frozen encoder), else None.
+    # Cached reference encoder features for this episode (inference, same encoder weights), else None.
     reference_features: Tensor | None
     # Contact labels from `contact_label_key`, if the batch has them.
     labels: Tensor | None
@@ -120,7 +120,8 @@ class CAATPolicyMixin:
             reference = self._dataset_reference(batch["episode_index"], tactile)
         else:
             reference = self._episode_reference.get(tactile)
-            reference_features, from_episode = self._episode_reference.features, True
+            version = self.model.caat.encoder.weights_version()
+            reference_features, from_episode = self._episode_reference.features(version), True
         labels = batch.get(config.contact_label_key)
         return TactileInputs(tactile, reference, reference_features, labels, from_episode)
 
@@ -143,9 +144,15 @@ class CAATPolicyMixin:
         return reference.expand_as(tactile)
 
     def remember_reference_features(self, inputs: TactileInputs, tokens: TactileTokens) -> None:
-        """At inference with a frozen encoder, keep the episode's reference features (encode T_ref once)."""
-        if inputs.from_episode and self.model.caat.encoder.frozen:
-            self._episode_reference.features = tokens.reference_features
+        """At inference, keep the episode's reference features: T_ref is encoded once per episode.
+
+        For a frozen encoder always; for a trainable one while the policy is in eval mode. The features are
+        keyed by the encoder's weights version, so an update of the weights (an optimizer step between
+        episodes' chunks, ``load_state_dict``) re-encodes the reference instead of reusing stale features.
+        """
+        encoder = self.model.caat.encoder
+        if inputs.from_episode and (encoder.frozen or not self.training):
+            self._episode_reference.remember_features(tokens.reference_features, encoder.weights_version())
 
     # ------------------------------------------------------------------------------------------
     # Loss and logging

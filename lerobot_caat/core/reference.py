@@ -77,19 +77,33 @@ class EpisodeReferenceCache:
 
 
 class EpisodeReference:
-    """Inference-time reference: captured from the first observation after ``reset()``."""
+    """Inference-time reference: captured from the first observation after ``reset()``.
+
+    Also holds the reference's encoder features for reuse within the episode, keyed by the encoder's
+    :meth:`~lerobot_caat.core.tactile_encoder.TactileEncoder.weights_version` so that they are never reused
+    after the weights changed.
+    """
 
     def __init__(self):
         self.frames: Tensor | None = None
-        self.features: Tensor | None = None
+        self._features: Tensor | None = None
+        self._features_version: tuple[int, ...] | None = None
 
     def reset(self) -> None:
         self.frames = None
-        self.features = None
+        self._features = None
+        self._features_version = None
 
     def get(self, tactile: Tensor) -> Tensor:
         """Capture ``tactile`` (B, S, C, H, W) on the first call of an episode, then return the capture."""
         if self.frames is None or self.frames.shape[0] != tactile.shape[0]:
             self.frames = tactile.detach().clone()
-            self.features = None
+            self._features = None
         return self.frames
+
+    def remember_features(self, features: Tensor, version: tuple[int, ...]) -> None:
+        self._features, self._features_version = features.detach(), version
+
+    def features(self, version: tuple[int, ...]) -> Tensor | None:
+        """The remembered reference features if they were encoded by the weights of ``version``, else None."""
+        return self._features if self._features_version == version else None

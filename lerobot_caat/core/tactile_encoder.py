@@ -173,6 +173,14 @@ class TactileEncoder(nn.Module):
     def num_tokens(self) -> int:
         return self.token_grid[0] * self.token_grid[1]
 
+    def weights_version(self) -> tuple[int, ...]:
+        """Changes whenever a parameter is updated in place (optimizer step, ``load_state_dict``).
+
+        The key under which encoded features may be reused: features computed under one version are exactly
+        what the encoder would compute again while the version stays the same.
+        """
+        return tuple(p._version for p in self.parameters())
+
     def train(self, mode: bool = True) -> TactileEncoder:
         super().train(mode)
         if self.frozen:

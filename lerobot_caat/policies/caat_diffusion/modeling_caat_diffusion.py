@@ -491,11 +491,14 @@ class CAATDiffusionModel(DiffusionModel):
         labels = inputs.labels
         if labels is not None:
             labels = labels.reshape(batch_size * n_obs, -1)
+        reference = reference.expand_as(tactile)
+        reference_features = inputs.reference_features
+        if reference_features is None and n_obs > 1 and reference.stride(1) == 0:
+            # One reference for every observation step (first-frame references): encode it once, not per step.
+            once = self.caat.encode(reference[:, 0])  # (B, S, N, E)
+            reference_features = once.unsqueeze(1).expand(-1, n_obs, *once.shape[1:]).flatten(0, 1)
         tokens = self.caat.tokenize(
-            tactile.flatten(0, 1),
-            reference.expand_as(tactile).flatten(0, 1),
-            inputs.reference_features,
-            labels,
+            tactile.flatten(0, 1), reference.flatten(0, 1), reference_features, labels
         )
         self.tactile_tokens = tokens
         return tokens
