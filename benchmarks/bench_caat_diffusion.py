@@ -241,6 +241,10 @@ def main() -> None:
             "denoising loop only, caat DDPM-100", "denoising loop only, caat DDIM-10"
         ),
     }
+    # A chunk costs F + steps * s: s per denoising step, F the once-per-chunk observation work. The whole-chunk
+    # DDIM-10 speed-up (F + 100 s) / (F + 10 s) reaches 8x only when F <= 2 s.
+    step_ms = (median["chunk caat DDPM-100"] - median["chunk caat DDIM-10"]) / 90
+    fixed_ms = median["chunk caat DDIM-10"] - 10 * step_ms
     machine = f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}"
     if device.type == "cuda":
         machine += f", {torch.cuda.get_device_name(device)}"
@@ -256,6 +260,10 @@ def main() -> None:
         print(f"| {name} | {median[name]:.1f} | {min(samples[name]) * 1000:.1f} |")
     for key, value in summary.items():
         print(f"{key}: {value:+.1%}" if "over" in key else f"{key}: {value:.2f}x")
+    print(
+        f"chunk = F + steps * s (caat): s = {step_ms:.2f} ms per denoising step, F = {fixed_ms:.1f} ms per chunk "
+        f"(8x needs F <= 2 s = {2 * step_ms:.1f} ms)"
+    )
     ok_overhead = max(summary["caat_over_concat_train"], summary["caat_over_concat_ddpm100"]) <= 0.05
     ok_ddim = min(summary["ddim10_speedup_caat"], summary["ddim10_speedup_concat"]) >= 8
     print(
@@ -264,7 +272,16 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(
-                {"args": vars(args), "machine": machine, "median_ms": median, "summary": summary}, f, indent=2
+                {
+                    "args": vars(args),
+                    "machine": machine,
+                    "median_ms": median,
+                    "summary": summary,
+                    "step_ms": step_ms,
+                    "fixed_per_chunk_ms": fixed_ms,
+                },
+                f,
+                indent=2,
             )
 
 
