@@ -21,7 +21,8 @@ EVAL="$OUT/eval/caat_act_${FUSION}_$TASK"
 
 run() { echo; echo "+ $*"; "$@"; }
 
-# 1. Demonstrations (resumes if interrupted; only successful expert episodes are kept).
+# 1. Demonstrations (resumes if interrupted; a finished dataset with the same settings is reused; only
+#    successful expert episodes are kept).
 run lerobot-caat-collect --env.task="$TASK" --num_episodes="$EPISODES" --seed=0 \
     --dataset.repo_id="local/${TASK,,}" --dataset.root="$DATA"
 

@@ -98,7 +98,18 @@ def test_collect_is_worker_count_independent_and_resumes(tmp_path):
     b = np.stack([fresh[i]["action"].numpy() for i in range(len(fresh))])
     np.testing.assert_array_equal(a, b)
 
-    with pytest.raises(FileExistsError, match="already exists"):
+    # Re-running the same command on the finished dataset does nothing (worker count does not matter).
+    info = root2 / "meta" / "info.json"
+    before = info.stat().st_mtime_ns
+    assert C.collect(small_cfg(root2, 3, num_workers=1, task="LiftBottle-v0")) == root2
+    assert info.stat().st_mtime_ns == before and not Path(str(root2) + ".staging").exists()
+    # Other settings, or a dataset this tool did not write, are refused with what differs.
+    with pytest.raises(FileExistsError, match="num_episodes was 3, now 2"):
+        C.collect(small_cfg(root2, 2, num_workers=1, task="LiftBottle-v0"))
+    with pytest.raises(FileExistsError, match="env.task was 'LiftBottle-v0', now 'LiftCan-v0'"):
+        C.collect(small_cfg(root2, 3, num_workers=1, task="LiftCan-v0"))
+    (root2 / C.COLLECT_RECORD).unlink()
+    with pytest.raises(FileExistsError, match="not written by lerobot-caat-collect"):
         C.collect(small_cfg(root2, 3, num_workers=1, task="LiftBottle-v0"))
 
 

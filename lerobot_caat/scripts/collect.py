@@ -12,7 +12,9 @@ dataset does not depend on the number of workers.
 Crash safety / resume: every finished attempt is first written atomically to a staging folder next to the
 dataset (``<root>.staging``). The LeRobotDataset is only built once enough successes are staged, so an
 interrupted run (Ctrl-C, kill, power loss) never leaves a half-written dataset: re-running the same command
-reuses the staged attempts and continues. The staging folder is deleted when the dataset is complete.
+reuses the staged attempts and continues. The staging folder is deleted when the dataset is complete, and
+the settings are recorded in ``<root>/meta/caat_collect.json``: re-running the same command on a finished
+dataset does nothing; different settings (or a dataset not written here) are refused, naming what differs.
 
 Saved alongside the data: one no-contact reference image per tactile sensor at
 ``<root>/meta/tactile_reference/<sensor>.png`` (for the policy's ``image`` reference mode).
@@ -47,6 +49,8 @@ logger = logging.getLogger(__name__)
 STATE_NAMES = ["x", "y", "z", "yaw", "finger_left", "finger_right", "grip_command"]
 ACTION_NAMES = ["x", "y", "z", "yaw", "grip"]
 STAGING_VERSION = 1
+# Written into a finished dataset: the settings it was collected with.
+COLLECT_RECORD = "meta/caat_collect.json"
 
 
 @dataclass
@@ -257,6 +261,37 @@ def _staging_signature(cfg: CollectConfig) -> dict:
     return {"version": STAGING_VERSION, "env": env, "seed": cfg.seed, "touch_blind": cfg.expert_touch_blind}
 
 
+def _collection_record(cfg: CollectConfig) -> dict:
+    """What determines a finished dataset's content (worker count and attempt budget do not)."""
+    return {**_staging_signature(cfg), "num_episodes": cfg.num_episodes, "video": cfg.dataset.video}
+
+
+def _finished_dataset_differences(cfg: CollectConfig, root: Path) -> str:
+    """'' when ``root`` holds the dataset these settings would collect, else what differs."""
+    path = root / COLLECT_RECORD
+    if not path.exists():
+        return f"not written by lerobot-caat-collect: no {COLLECT_RECORD}"
+    old, new = json.loads(path.read_text()), json.loads(json.dumps(_collection_record(cfg), sort_keys=True))
+    keys = sorted(k for k in {*old, *new} if old.get(k) != new.get(k))
+    if "env" in keys:
+        keys.remove("env")
+        keys += [
+            f"env.{k}" for k in sorted({*old["env"], *new["env"]}) if old["env"].get(k) != new["env"].get(k)
+        ]
+    return (
+        ""
+        if not keys
+        else "collected with different settings: "
+        + ", ".join(f"{k} was {_lookup(old, k)!r}, now {_lookup(new, k)!r}" for k in keys)
+    )
+
+
+def _lookup(record: dict, dotted: str):
+    for part in dotted.split("."):
+        record = record.get(part) if isinstance(record, dict) else None
+    return record
+
+
 def _prepare_staging(cfg: CollectConfig, root: Path) -> Path:
     staging = Path(str(root) + ".staging")
     sig_path = staging / "collect_config.json"
@@ -300,8 +335,15 @@ def collect(cfg: CollectConfig) -> Path:
     root = Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
     staging_exists = Path(str(root) + ".staging").exists()
     if root.exists() and (root / "meta" / "info.json").exists() and not staging_exists:
+        differences = _finished_dataset_differences(cfg, root)
+        if not differences:
+            print(
+                f"Dataset at {root} already holds the {cfg.num_episodes} requested episodes, collected with "
+                "these settings: nothing to collect."
+            )
+            return root
         raise FileExistsError(
-            f"A dataset already exists at {root}. Choose another --dataset.root or delete it first."
+            f"A dataset already exists at {root} ({differences}). Choose another --dataset.root or delete it first."
         )
     staging = _prepare_staging(cfg, root)
     done = _scan_staging(staging)
@@ -374,6 +416,8 @@ def collect(cfg: CollectConfig) -> Path:
     print(f"Kept {cfg.num_episodes} successful episodes; discarded {discarded} failed attempts.")
 
     ds = build_dataset(cfg, root, [_stage_path(staging, i, True) for i in kept])
+    # What was collected, so that re-running the same command finds the dataset complete.
+    (root / COLLECT_RECORD).write_text(json.dumps(_collection_record(cfg), indent=2, sort_keys=True))
     shutil.rmtree(staging, ignore_errors=True)
     print(
         f"Dataset written to {root} ({ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames) "
