@@ -237,6 +237,26 @@ def test_trainable_encoder_reuses_reference_features_until_its_weights_change():
     assert not torch.equal(after_update, reused)
 
 
+def test_recorded_reference_is_encoded_once_while_it_holds_still_also_under_inference_mode():
+    """key/image references (from the processor) are reused chunk after chunk while equal, re-encoded when
+    they change; lerobot-eval runs the policy under torch.inference_mode."""
+    policy = make_policy(reference_mode="key", reference_keys=["a_ref", "b_ref"], n_action_steps=1).eval()
+    calls = []
+    policy.model.caat.encoder.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    still = make_batch(1, seed=0, references=True)
+    with torch.inference_mode():
+        for seed in range(3):
+            batch = {
+                **make_batch(1, seed=seed, references=True),
+                **{k: v for k, v in still.items() if k.endswith(".reference")},
+            }
+            policy.select_action({k: v.clone() for k, v in batch.items()})
+        assert calls == [2, 2, 2, 2]  # reference encoded with the first chunk only
+        calls.clear()
+        policy.select_action(make_batch(1, seed=9, references=True))  # another reference
+        assert calls == [2, 2]
+
+
 def test_training_reference_is_first_frame_of_the_same_episode(tactile_dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

@@ -26,6 +26,7 @@ from lerobot_caat.core.fusion import (
     projected_attention,
 )
 from lerobot_caat.core.masking import dynamic_tactile_mask
+from lerobot_caat.core.reference import ReferenceFeatureCache
 from lerobot_caat.core.tactile_encoder import TactileEncoder
 from lerobot_caat.core.tactile_images import check_tactile_frame, prepare_tactile
 
@@ -358,3 +359,32 @@ def test_contact_detector_loss_accuracy_and_frozen_reload(tmp_path):
         load_contact_detector(ContactDetector(3, channels=8), path)
     with pytest.raises(FileNotFoundError, match="contact_detector_path"):
         load_contact_detector(other, tmp_path / "missing.safetensors")
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference feature cache
+# ---------------------------------------------------------------------------------------------
+def test_reference_feature_cache_reuses_only_identical_frames_and_weights():
+    cache = ReferenceFeatureCache()
+    frames, features = torch.rand(1, 2, 3, 4, 4), torch.rand(1, 2, 5, 8)
+
+    def hit(x: torch.Tensor, version: tuple) -> bool:
+        found = cache.lookup(x, version)
+        return found is not None and torch.equal(found, features)
+
+    assert cache.lookup(frames, (0,)) is None
+    cache.store(frames, features, (0,))
+    assert hit(frames, (0,))  # the same tensor
+    assert hit(frames[:, :].expand(1, 2, 3, 4, 4), (0,))  # a view of it
+    assert hit(frames.clone(), (0,))  # equal content, another tensor
+    assert not hit(frames, (1,))  # the encoder's weights changed
+    assert not hit(frames[:, :1], (0,))  # other shape
+    frames[0, 0, 0, 0, 0] += 1.0  # modified in place after it was stored
+    assert not hit(frames, (0,))
+    with torch.inference_mode():  # lerobot-eval's rollout: inference tensors track no version
+        captured = torch.rand(1, 2, 3, 4, 4)
+        cache.store(captured, features, (0,))
+        assert hit(captured, (0,))
+        assert not hit(captured + 1, (0,))
+    cache.clear()
+    assert cache.lookup(captured, (0,)) is None

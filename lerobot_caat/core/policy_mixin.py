@@ -36,11 +36,9 @@ class TactileInputs:
     tactile: Tensor
     # Same shape as `tactile`: processed no-contact references.
     reference: Tensor
-    # Cached reference encoder features for this episode (inference, same encoder weights), else None.
-    reference_features: Tensor | None
     # Contact labels from `contact_label_key`, if the batch has them.
     labels: Tensor | None
-    # True when the reference is the episode capture of inference (its features can be cached).
+    # True when the reference is the episode capture of inference (first frame after reset()).
     from_episode: bool = False
 
 
@@ -108,7 +106,7 @@ class CAATPolicyMixin:
         for key in keys:  # values were checked where they were prepared (step or ensure_tactile_prepared)
             check_tactile_frame(key, batch[key], config.tactile_channels, check_finite=False)
         tactile = torch.stack([batch[k] for k in keys], dim=-4)
-        reference_features, from_episode = None, False
+        from_episode = False
         if all(reference_key(k) in batch for k in keys):
             reference = torch.stack([batch[reference_key(k)] for k in keys], dim=-4)
         elif config.reference_mode != "first_frame":
@@ -119,11 +117,9 @@ class CAATPolicyMixin:
         elif "episode_index" in batch:
             reference = self._dataset_reference(batch["episode_index"], tactile)
         else:
-            reference = self._episode_reference.get(tactile)
-            version = self.model.caat.encoder.weights_version()
-            reference_features, from_episode = self._episode_reference.features(version), True
+            reference, from_episode = self._episode_reference.get(tactile), True
         labels = batch.get(config.contact_label_key)
-        return TactileInputs(tactile, reference, reference_features, labels, from_episode)
+        return TactileInputs(tactile, reference, labels, from_episode)
 
     def _dataset_reference(self, episode_index: Tensor, tactile: Tensor) -> Tensor:
         if self._reference_cache is None:
@@ -142,17 +138,6 @@ class CAATPolicyMixin:
         while reference.ndim < tactile.ndim:
             reference = reference.unsqueeze(1)
         return reference.expand_as(tactile)
-
-    def remember_reference_features(self, inputs: TactileInputs, tokens: TactileTokens) -> None:
-        """At inference, keep the episode's reference features: T_ref is encoded once per episode.
-
-        For a frozen encoder always; for a trainable one while the policy is in eval mode. The features are
-        keyed by the encoder's weights version, so an update of the weights (an optimizer step between
-        episodes' chunks, ``load_state_dict``) re-encodes the reference instead of reusing stale features.
-        """
-        encoder = self.model.caat.encoder
-        if inputs.from_episode and (encoder.frozen or not self.training):
-            self._episode_reference.remember_features(tokens.reference_features, encoder.weights_version())
 
     # ------------------------------------------------------------------------------------------
     # Loss and logging

@@ -6,6 +6,9 @@
   ``lerobot-eval`` only calls ``policy.reset()`` between episodes, so the policy, not a processor step,
   owns this state.
 - ``key`` / ``image``: attached by the ``caat_tactile_processor`` step under ``<key>.reference``.
+
+At inference the reference's encoder features are reused while the frames and the encoder's weights stay
+the same (:class:`ReferenceFeatureCache`, owned by the ``CAATModule``).
 """
 
 from __future__ import annotations
@@ -77,33 +80,68 @@ class EpisodeReferenceCache:
 
 
 class EpisodeReference:
-    """Inference-time reference: captured from the first observation after ``reset()``.
-
-    Also holds the reference's encoder features for reuse within the episode, keyed by the encoder's
-    :meth:`~lerobot_caat.core.tactile_encoder.TactileEncoder.weights_version` so that they are never reused
-    after the weights changed.
-    """
+    """Inference-time reference: captured from the first observation after ``reset()``."""
 
     def __init__(self):
         self.frames: Tensor | None = None
-        self._features: Tensor | None = None
-        self._features_version: tuple[int, ...] | None = None
 
     def reset(self) -> None:
         self.frames = None
-        self._features = None
-        self._features_version = None
 
     def get(self, tactile: Tensor) -> Tensor:
         """Capture ``tactile`` (B, S, C, H, W) on the first call of an episode, then return the capture."""
         if self.frames is None or self.frames.shape[0] != tactile.shape[0]:
             self.frames = tactile.detach().clone()
-            self._features = None
         return self.frames
 
-    def remember_features(self, features: Tensor, version: tuple[int, ...]) -> None:
-        self._features, self._features_version = features.detach(), version
 
-    def features(self, version: tuple[int, ...]) -> Tensor | None:
-        """The remembered reference features if they were encoded by the weights of ``version``, else None."""
-        return self._features if self._features_version == version else None
+class ReferenceFeatureCache:
+    """Encoder features of the last reference frames encoded at inference, reused while nothing changed.
+
+    A reference is usually the same frames chunk after chunk (an episode's first-frame capture, a blank
+    image, a recorded reference key that holds still), so encoding it once is enough. Reuse is exact: the
+    features are keyed by the frames' content and by the encoder's weights version (see
+    :meth:`~lerobot_caat.core.tactile_encoder.TactileEncoder.weights_version`). The content check is free
+    for the same tensor (or a view of it) unmodified since it was stored, and a ``torch.equal`` otherwise.
+    """
+
+    def __init__(self):
+        self._source: Tensor | None = None  # the tensor stored (kept alive: its memory cannot be reused)
+        self._source_key: tuple | None = None
+        self._frames: Tensor | None = None  # a copy of its content at store time
+        self._features: Tensor | None = None
+        self._version: tuple[int, ...] | None = None
+
+    @staticmethod
+    def _identity(frames: Tensor) -> tuple | None:
+        # Views share their base's version counter, which every in-place write bumps. Tensors made under
+        # torch.inference_mode (lerobot-eval's rollout) track no version: they always take the equality check.
+        if frames.is_inference():
+            return None
+        return (
+            frames.data_ptr(),
+            frames.shape,
+            frames.stride(),
+            frames.dtype,
+            frames.device,
+            frames._version,
+        )
+
+    def lookup(self, frames: Tensor, version: tuple[int, ...]) -> Tensor | None:
+        """The stored features if ``frames`` equal the stored frames and ``version`` the stored version."""
+        cached = self._frames
+        if cached is None or version != self._version:
+            return None
+        identity = self._identity(frames)
+        if identity is not None and identity == self._source_key:
+            return self._features
+        if (cached.shape, cached.dtype, cached.device) != (frames.shape, frames.dtype, frames.device):
+            return None
+        return self._features if torch.equal(cached, frames) else None
+
+    def store(self, frames: Tensor, features: Tensor, version: tuple[int, ...]) -> None:
+        self._source, self._source_key = frames, self._identity(frames)
+        self._frames, self._features, self._version = frames.detach().clone(), features.detach(), version
+
+    def clear(self) -> None:
+        self.__init__()

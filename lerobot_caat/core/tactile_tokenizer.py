@@ -16,6 +16,7 @@ from torch import Tensor, nn
 from lerobot_caat.core.contact_detector import ContactDetector, load_contact_detector
 from lerobot_caat.core.fusion import ContactScaling, ModalityGate
 from lerobot_caat.core.masking import dynamic_tactile_mask
+from lerobot_caat.core.reference import ReferenceFeatureCache
 from lerobot_caat.core.tactile_encoder import TactileEncoder
 
 logger = logging.getLogger(__name__)
@@ -51,8 +52,6 @@ class TactileTokens:
     contact_logits: Tensor
     # (B,) bool contact state z used for scaling (any sensor in contact).
     contact: Tensor
-    # (B, S, N, E) encoder features of the reference (reusable within an episode).
-    reference_features: Tensor
 
 
 class CAATModule(nn.Module):
@@ -76,6 +75,7 @@ class CAATModule(nn.Module):
             self.contact_detector.requires_grad_(False)
         self.scaling = ContactScaling(config.scaling, config.gamma_no_contact, config.gamma_contact)
         self.gate = ModalityGate() if config.fusion == "gate" else None
+        self.reference_cache = ReferenceFeatureCache()
 
     @property
     def num_sensors(self) -> int:
@@ -95,6 +95,18 @@ class CAATModule(nn.Module):
         feats = self.encoder(images.flatten(0, 1))
         return feats.reshape(b, s, *feats.shape[1:])
 
+    def encode_reference(self, reference: Tensor) -> Tensor:
+        """``encode(reference)``; at inference (eval mode, no grad) reused while the frames and the encoder
+        weights are unchanged (:class:`ReferenceFeatureCache`)."""
+        if self.training or torch.is_grad_enabled():
+            return self.encode(reference)
+        version = self.encoder.weights_version()
+        features = self.reference_cache.lookup(reference, version)
+        if features is None:
+            features = self.encode(reference)
+            self.reference_cache.store(reference, features, version)
+        return features
+
     def positions(self) -> Tensor:
         """(S*N, D): 2-D grid positions plus the learned sensor embedding."""
         n = self.tokens_per_sensor
@@ -112,14 +124,14 @@ class CAATModule(nn.Module):
 
         Args:
             tactile, reference: (B, S, C, H, W) processed frames (see ``prepare_tactile``).
-            reference_features: cached ``encode(reference)`` (same episode) to skip re-encoding it.
+            reference_features: ``encode(reference)`` when the caller already has it (else
+                :meth:`encode_reference`).
             contact_labels: ground-truth labels, used for z only when ``use_ground_truth_contact`` is set
                 and the module is training.
         """
         feats = self.encode(tactile)
         if reference_features is None:
-            with torch.set_grad_enabled(torch.is_grad_enabled() and not self.encoder.frozen):
-                reference_features = self.encode(reference)
+            reference_features = self.encode_reference(reference)
         if self.config.tactile_masking:
             keep, similarity = dynamic_tactile_mask(feats, reference_features, self.config.mask_threshold)
         else:
@@ -140,5 +152,4 @@ class CAATModule(nn.Module):
             similarity=similarity,
             contact_logits=contact_logits,
             contact=contact,
-            reference_features=reference_features,
         )

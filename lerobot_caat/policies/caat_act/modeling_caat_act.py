@@ -172,9 +172,7 @@ class CAATACT(ACT):
         cams = torch.cat(cam_tokens, dim=0) if cam_tokens else proprio[:0]
 
         # Tactile group: masked tokens (exactly zero where masked) with grid + sensor positions.
-        tokens = self.caat.tokenize(
-            inputs.tactile, inputs.reference, inputs.reference_features, inputs.labels
-        )
+        tokens = self.caat.tokenize(inputs.tactile, inputs.reference, contact_labels=inputs.labels)
         self.tactile_tokens = tokens
         tactile = tokens.tokens.transpose(0, 1)
         if self.config.fusion == "gate":
@@ -302,9 +300,8 @@ class CAATACTPolicy(CAATPolicyMixin, ACTPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor]) -> Tensor:
         if not self.config.has_tactile:
             return super().predict_action_chunk(batch)
-        batch, inputs = self._with_caat_inputs(batch)
+        batch, _ = self._with_caat_inputs(batch)
         actions = super().predict_action_chunk(batch)
-        self.remember_reference_features(inputs, self.model.tactile_tokens)
         self.model.tactile_tokens = None
         return actions
 

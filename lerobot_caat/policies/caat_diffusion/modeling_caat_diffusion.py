@@ -492,10 +492,10 @@ class CAATDiffusionModel(DiffusionModel):
         if labels is not None:
             labels = labels.reshape(batch_size * n_obs, -1)
         reference = reference.expand_as(tactile)
-        reference_features = inputs.reference_features
-        if reference_features is None and n_obs > 1 and reference.stride(1) == 0:
+        reference_features = None
+        if n_obs > 1 and reference.stride(1) == 0:
             # One reference for every observation step (first-frame references): encode it once, not per step.
-            once = self.caat.encode(reference[:, 0])  # (B, S, N, E)
+            once = self.caat.encode_reference(reference[:, 0])  # (B, S, N, E)
             reference_features = once.unsqueeze(1).expand(-1, n_obs, *once.shape[1:]).flatten(0, 1)
         tokens = self.caat.tokenize(
             tactile.flatten(0, 1), reference.flatten(0, 1), reference_features, labels
@@ -570,9 +570,8 @@ class CAATDiffusionPolicy(CAATPolicyMixin, DiffusionPolicy):
                     batch[key] = batch[key].unsqueeze(1)
             if self.config.image_features:
                 batch[OBS_IMAGES] = torch.stack([batch[k] for k in self.config.image_features], dim=-4)
-        batch, inputs = self._gather(batch)
+        batch, _ = self._gather(batch)
         actions = self.diffusion.generate_actions(batch, noise=noise)
-        self.remember_reference_features(inputs, self.diffusion.tactile_tokens)
         self.diffusion.tactile_tokens = None
         return actions
 

@@ -330,9 +330,7 @@ class CAATPI0Pytorch(PI0Pytorch):
                 f"caat_pi0 takes one tactile frame per sensor, (B, S, C, H, W); got {tuple(inputs.tactile.shape)} "
                 "(pi0 has no observation history: n_obs_steps must be 1)."
             )
-        tokens = self.caat.tokenize(
-            inputs.tactile, inputs.reference, inputs.reference_features, inputs.labels
-        )
+        tokens = self.caat.tokenize(inputs.tactile, inputs.reference, contact_labels=inputs.labels)
         self.tactile_tokens = tokens
         bsize, n_tactile = tokens.keep.shape
         positions = torch.cumsum(pad_masks, dim=1) - 1
@@ -577,13 +575,11 @@ class CAATPI0Policy(CAATPolicyMixin, PI0Policy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         if not self.config.has_tactile:
             return super().predict_action_chunk(batch, **kwargs)
-        inputs = self._set_caat_inputs(batch)
+        self._set_caat_inputs(batch)
         try:
-            actions = super().predict_action_chunk(batch, **kwargs)
+            return super().predict_action_chunk(batch, **kwargs)
         finally:
-            tokens = self._clear_caat_inputs()
-        self.remember_reference_features(inputs, tokens)
-        return actions
+            self._clear_caat_inputs()
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         if not self.config.has_tactile:
