@@ -256,6 +256,15 @@ def test_recorded_reference_is_encoded_once_while_it_holds_still_also_under_infe
         policy.select_action(make_batch(1, seed=9, references=True))  # another reference
         assert calls == [2, 2]
 
+    # first_frame under inference mode: the capture stays a normal tensor (recognised without a pixel compare)
+    policy = make_policy(n_action_steps=1).eval()
+    calls = []
+    policy.model.caat.encoder.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    with torch.inference_mode():
+        for seed in range(3):
+            policy.select_action(make_batch(1, seed=seed))
+    assert calls == [2, 2, 2, 2] and not policy._episode_reference.frames.is_inference()
+
 
 def test_training_reference_is_first_frame_of_the_same_episode(tactile_dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

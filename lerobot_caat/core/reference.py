@@ -91,7 +91,10 @@ class EpisodeReference:
     def get(self, tactile: Tensor) -> Tensor:
         """Capture ``tactile`` (B, S, C, H, W) on the first call of an episode, then return the capture."""
         if self.frames is None or self.frames.shape[0] != tactile.shape[0]:
-            self.frames = tactile.detach().clone()
+            # A normal tensor even under torch.inference_mode (lerobot-eval's rollout): it keeps a version
+            # counter, so the feature cache recognises it (and its views) without comparing pixels.
+            with torch.inference_mode(False), torch.no_grad():
+                self.frames = tactile.detach().clone()
         return self.frames
 
 
