@@ -186,6 +186,41 @@ def main() -> None:
         model.tactile_tokens = None
         return time.perf_counter() - start
 
+    # One denoising step alone (cached observation keys/values), and the camera encoder alone, at batch 1:
+    # the per-step cost of the readout and the largest part of the once-per-chunk work.
+    stacked = {k: torch.stack(list(q), dim=1) for k, q in policy._queues.items() if k != ACTION and q}
+    stacked[TACTILE_PREPARED_KEY] = torch.tensor(True)
+    with torch.no_grad():
+        step_ctx = policy.diffusion._prepare_global_conditioning(policy._gather(stacked)[0])
+        caat_scales = step_ctx.scales
+        step_sample = torch.randn(1, 10, args.action_dim, device=device)
+        step_time = torch.tensor([50], device=device)
+        policy.diffusion.denoiser(step_sample, step_time, step_ctx)  # fills the prefix cache
+    policy.diffusion.tactile_tokens = None
+    camera_frames = stacked["observation.images"].flatten(0, 2)  # (n_obs * cameras, C, H, W)
+
+    def denoising_step(fusion: str, repeats: int = 20) -> float:
+        """Mean of ``repeats`` consecutive steps (warm, as inside a chunk's denoising loop)."""
+        step_ctx.scales = caat_scales if fusion == "caat" else None  # what config.fusion selects
+        with torch.no_grad():
+            policy.diffusion.denoiser(step_sample, step_time, step_ctx)
+            sync(device)
+            start = time.perf_counter()
+            for _ in range(repeats):
+                policy.diffusion.denoiser(step_sample, step_time, step_ctx)
+            sync(device)
+        return (time.perf_counter() - start) / repeats
+
+    def camera_encoder() -> float:
+        encoder = policy.diffusion.rgb_encoder
+        encoder = encoder[0] if isinstance(encoder, torch.nn.ModuleList) else encoder
+        with torch.no_grad():
+            sync(device)
+            start = time.perf_counter()
+            encoder(camera_frames)
+            sync(device)
+        return time.perf_counter() - start
+
     def train_step(fusion: str) -> float:
         policy.train()
         with fusion_mode(fusion):
@@ -223,6 +258,9 @@ def main() -> None:
         "chunk caat DDPM-100 no obs cache": lambda: chunk("caat", "DDPM", 100, cache=False),
         "denoising loop only, caat DDPM-100": lambda: denoise_only("DDPM", 100),
         "denoising loop only, caat DDIM-10": lambda: denoise_only("DDIM", 10),
+        "one denoising step (B=1, mean of 20), caat": lambda: denoising_step("caat"),
+        "one denoising step (B=1, mean of 20), concat": lambda: denoising_step("concat"),
+        "camera encoder alone (n_obs frames)": camera_encoder,
     }
     samples = run_interleaved(variants, args.rounds, args.warmup)
     median = {name: statistics.median(v) * 1000 for name, v in samples.items()}
@@ -240,6 +278,10 @@ def main() -> None:
         "ddim10_speedup_denoising_loop_only": ratio(
             "denoising loop only, caat DDPM-100", "denoising loop only, caat DDIM-10"
         ),
+        "caat_over_concat_one_denoising_step": ratio(
+            "one denoising step (B=1, mean of 20), caat", "one denoising step (B=1, mean of 20), concat"
+        )
+        - 1,
     }
     # A chunk costs F + steps * s: s per denoising step, F the once-per-chunk observation work. The whole-chunk
     # DDIM-10 speed-up (F + 100 s) / (F + 10 s) reaches 8x only when F <= 2 s.
