@@ -169,15 +169,19 @@ def main() -> None:
         finally:
             policy.config.fusion = "caat"
 
+    def queued_batch() -> dict[str, torch.Tensor]:
+        """The policy's observation queues stacked into a model batch (as its predict_action_chunk does)."""
+        stacked = {k: torch.stack(list(q), dim=1) for k, q in policy._queues.items() if k != ACTION and q}
+        stacked[TACTILE_PREPARED_KEY] = torch.tensor(True)  # queued frames were prepared on the way in
+        return stacked
+
     def denoise_only(scheduler: str, steps: int) -> float:
         """The stock sampling loop alone, on observation tokens encoded beforehand (fresh prefix cache)."""
         model = policy.diffusion
         policy.eval()
         policy.config.inference_scheduler_type, policy.config.num_inference_steps = scheduler, steps
-        stacked = {k: torch.stack(list(q), dim=1) for k, q in policy._queues.items() if k != ACTION and q}
-        stacked[TACTILE_PREPARED_KEY] = torch.tensor(True)  # queued frames were prepared on the way in
         with torch.no_grad():
-            ctx = model._prepare_global_conditioning(policy._gather(stacked)[0])
+            ctx = model._prepare_global_conditioning(policy._gather(queued_batch())[0])
             sync(device)
             start = time.perf_counter()
             with model._inference_scheduler():
@@ -188,8 +192,7 @@ def main() -> None:
 
     # One denoising step alone (cached observation keys/values), and the camera encoder alone, at batch 1:
     # the per-step cost of the readout and the largest part of the once-per-chunk work.
-    stacked = {k: torch.stack(list(q), dim=1) for k, q in policy._queues.items() if k != ACTION and q}
-    stacked[TACTILE_PREPARED_KEY] = torch.tensor(True)
+    stacked = queued_batch()
     with torch.no_grad():
         step_ctx = policy.diffusion._prepare_global_conditioning(policy._gather(stacked)[0])
         caat_scales = step_ctx.scales
