@@ -1,0 +1,193 @@
+"""A benchmark grid: tasks x methods x demo budgets x training seeds, read from a JSON file.
+
+Each combination is a :class:`Cell`: one ``lerobot-train`` run and its evaluation, written to one JSON file
+under ``results_dir`` and never recomputed once written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from lerobot_caat.envs.registry import TASK_NAMES
+
+# Method name (as in the paper's tables) -> display label and `--policy.*` overrides on the backbone preset.
+METHODS: dict[str, tuple[str, dict[str, object]]] = {
+    "camera_only": ("Camera + state (no touch)", {"use_tactile": False}),
+    "concat_dtm": ("Concat + DTM", {"fusion": "concat", "tactile_masking": True}),
+    "gate_dtm": ("Gate + DTM", {"fusion": "gate", "tactile_masking": True}),
+    "caat_numerical_dtm": (
+        "CAAT (numerical) + DTM",
+        {"fusion": "caat", "scaling": "numerical", "tactile_masking": True},
+    ),
+    "caat_binary_dtm": ("CAAT (binary) + DTM", {"fusion": "caat", "scaling": "binary", "tactile_masking": True}),
+    "caat_learnable_dtm": (
+        "CAAT (learnable) + DTM",
+        {"fusion": "caat", "scaling": "learnable", "tactile_masking": True},
+    ),
+    "concat": ("Concat (no DTM)", {"fusion": "concat", "tactile_masking": False}),
+    "gate": ("Gate (no DTM)", {"fusion": "gate", "tactile_masking": False}),
+    "caat_numerical": (
+        "CAAT (numerical, no DTM)",
+        {"fusion": "caat", "scaling": "numerical", "tactile_masking": False},
+    ),
+}
+
+ABLATIONS = ("frozen", "shuffled")
+
+
+@dataclass
+class CollectSpec:
+    """One demo collection per task; every smaller budget trains on its first episodes."""
+
+    num_episodes: int = 150  # successful expert episodes collected per task (>= the largest budget)
+    seed: int = 0  # attempt i uses env seed seed + i
+    max_attempts: int | None = None  # default of lerobot-caat-collect: 3 * num_episodes + 20
+
+    def seed_range(self) -> range:
+        """Every env seed the collector may use (its attempt budget)."""
+        attempts = self.max_attempts or 3 * self.num_episodes + 20
+        return range(self.seed, self.seed + attempts)
+
+
+@dataclass
+class EvalSpec:
+    """Evaluation episodes, identical for every method so that methods are compared on paired episodes."""
+
+    n_episodes: int = 200  # episodes per checkpoint
+    seed_start: int = 100_000  # env seeds seed_start .. seed_start + n_episodes - 1 (disjoint from demos)
+    batch_size: int = 10  # envs stepped together (one policy call for the batch)
+    ablations: list[str] = field(default_factory=lambda: list(ABLATIONS))  # tactile policies only
+    ablation_episodes: int = 100  # first episodes of the same seeds, on the last checkpoint
+    donor_seed_offset: int = 500_000  # shuffled ablation: touch from the expert at seed + offset
+
+    def seeds(self, n: int | None = None) -> list[int]:
+        return list(range(self.seed_start, self.seed_start + (n or self.n_episodes)))
+
+
+@dataclass
+class GridConfig:
+    name: str  # the grid's name (results go to results_dir/<name>)
+    policy_config: str  # a lerobot-train preset (JSON) whose "policy" block is the backbone
+    tasks: list[str]
+    methods: list[str]
+    demos: list[int]  # demo budgets (episodes of the task's collection, first N)
+    train_seeds: list[int]  # lerobot-train --seed values (torch init and data order)
+    steps: int = 1200
+    batch_size: int = 16
+    save_freq: int = 300  # checkpoints: the learning curve and the checkpoints ranked over
+    rank_checkpoints: int = 2  # success is averaged over the last this many checkpoints
+    num_workers: int = 2
+    collect: CollectSpec = field(default_factory=CollectSpec)
+    eval: EvalSpec = field(default_factory=EvalSpec)
+    curve_checkpoints: bool = False  # also evaluate every earlier checkpoint (learning curve)
+    results_dir: str = "benchmarks/results"
+    work_dir: str = "outputs/bench"  # datasets and training runs (not committed)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> GridConfig:
+        raw = json.loads(Path(path).read_text())
+        if not isinstance(raw, dict):
+            raise ValueError(f"{path}: expected a JSON object with the grid's fields.")
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(raw) - known)
+        if unknown:
+            raise ValueError(f"{path}: unknown grid key(s) {unknown}; valid keys: {sorted(known)}.")
+        collect = CollectSpec(**raw.pop("collect", {}))
+        eval_spec = EvalSpec(**raw.pop("eval", {}))
+        cfg = cls(**raw, collect=collect, eval=eval_spec)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        for task in self.tasks:
+            if task not in TASK_NAMES:
+                raise ValueError(f"grid.tasks: unknown task {task!r}; valid: {list(TASK_NAMES)}.")
+        for method in self.methods:
+            if method not in METHODS:
+                raise ValueError(f"grid.methods: unknown method {method!r}; valid: {list(METHODS)}.")
+        if not self.demos or min(self.demos) < 1 or max(self.demos) > self.collect.num_episodes:
+            raise ValueError(
+                f"grid.demos={self.demos}: every budget must be in [1, collect.num_episodes="
+                f"{self.collect.num_episodes}] (smaller budgets are subsets of one collection)."
+            )
+        if not self.train_seeds:
+            raise ValueError("grid.train_seeds: expected at least one seed.")
+        for ab in self.eval.ablations:
+            if ab not in ABLATIONS:
+                raise ValueError(f"grid.eval.ablations: unknown ablation {ab!r}; valid: {list(ABLATIONS)}.")
+        if not 1 <= self.eval.ablation_episodes <= self.eval.n_episodes:
+            raise ValueError("grid.eval.ablation_episodes must be in [1, eval.n_episodes].")
+        if self.save_freq < 1 or self.steps % self.save_freq:
+            raise ValueError(f"grid.save_freq={self.save_freq} must divide grid.steps={self.steps}.")
+        if not 1 <= self.rank_checkpoints <= self.steps // self.save_freq:
+            raise ValueError(
+                f"grid.rank_checkpoints={self.rank_checkpoints}: expected 1..{self.steps // self.save_freq} "
+                "(the number of checkpoints saved)."
+            )
+        demo_seeds = self.collect.seed_range()
+        for seeds, what in (
+            (self.eval.seeds(), "eval seeds"),
+            (
+                range(
+                    self.eval.seed_start + self.eval.donor_seed_offset,
+                    self.eval.seed_start + self.eval.donor_seed_offset + self.eval.n_episodes,
+                ),
+                "shuffled-ablation donor seeds",
+            ),
+        ):
+            overlap = set(seeds) & set(demo_seeds)
+            if overlap:
+                raise ValueError(
+                    f"grid: {what} overlap the demo collection's env seeds "
+                    f"({demo_seeds.start}..{demo_seeds.stop - 1}) at {sorted(overlap)[:5]}...; move "
+                    "eval.seed_start so that evaluation never sees a training episode."
+                )
+
+    def checkpoint_steps(self) -> list[int]:
+        return list(range(self.save_freq, self.steps + 1, self.save_freq))
+
+    def cells(self) -> list[Cell]:
+        return [
+            Cell(task, method, demos, seed)
+            for task in self.tasks
+            for demos in sorted(self.demos, reverse=True)
+            for seed in self.train_seeds
+            for method in self.methods
+        ]
+
+    def training_signature(self) -> dict:
+        """What a cell's result depends on besides its own coordinates (stored in each cell's JSON)."""
+        preset = json.loads(Path(self.policy_config).read_text())
+        return {
+            "policy_preset": preset.get("policy", {}),
+            "policy_config": self.policy_config,
+            "steps": self.steps,
+            "batch_size": self.batch_size,
+            "save_freq": self.save_freq,
+            "rank_checkpoints": self.rank_checkpoints,
+            "collect": asdict(self.collect),
+            "eval": asdict(self.eval),
+        }
+
+    def signature_hash(self) -> str:
+        text = json.dumps(self.training_signature(), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class Cell:
+    task: str
+    method: str
+    demos: int
+    seed: int
+
+    @property
+    def cell_id(self) -> str:
+        return f"{self.task}__{self.method}__{self.demos}demos__seed{self.seed}"
+
+    @property
+    def uses_tactile(self) -> bool:
+        return METHODS[self.method][1].get("use_tactile", True) is not False

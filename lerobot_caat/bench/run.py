@@ -1,0 +1,317 @@
+"""``lerobot-caat-bench``: fill a benchmark grid cell by cell, resumably.
+
+    lerobot-caat-bench --config=benchmarks/grids/pilot.json                 # run what is missing, in order
+    lerobot-caat-bench --config=benchmarks/grids/pilot.json --dry_run       # list cells and their state
+    lerobot-caat-bench --config=benchmarks/grids/pilot.json --launcher=slurm --slurm_partition=gpu
+    lerobot-caat-bench --config=benchmarks/grids/pilot.json --report        # tables and plots only
+
+A cell (task, method, demo budget, training seed) is: the task's demo collection (``lerobot-caat-collect``,
+once per task; a budget of N trains on its first N episodes via ``--dataset.episodes``), one ``lerobot-train``
+run, and the evaluation of its last ``rank_checkpoints`` checkpoints on the grid's evaluation seeds (plus
+the tactile ablations on the last checkpoint). Its result is one JSON file,
+``<results_dir>/<name>/cells/<cell_id>.json``, written atomically when the cell is complete and never
+recomputed: delete the file to redo a cell. An interrupted training run resumes from its last checkpoint
+(``lerobot-train --resume=true``). Cells are independent jobs: they run in sequence here by default, or are
+submitted through submitit (``--launcher=slurm``; ``--launcher=debug`` runs them through submitit's in-process
+executor, which is what the tests use).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+from datetime import UTC, datetime
+from pathlib import Path
+
+from tqdm import tqdm
+
+from lerobot_caat.bench.grid import METHODS, Cell, GridConfig
+
+CELL_FORMAT = 1
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+        ).stdout.strip()
+        return out.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def machine_description() -> dict:
+    import torch
+
+    return {
+        "hostname": platform.node(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+    }
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def _bin(name: str) -> str:
+    """A console script of this environment (next to the running interpreter), else from PATH."""
+    local = Path(sys.executable).parent / name
+    return str(local) if local.exists() else name
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as fh:
+        fh.write(f"\n+ {' '.join(cmd)}\n")
+        fh.flush()
+        proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT)
+    if proc.returncode:
+        raise RuntimeError(f"command failed (exit {proc.returncode}), see {log}: {' '.join(cmd)}")
+
+
+class GridRunner:
+    def __init__(self, grid: GridConfig):
+        self.grid = grid
+        self.results = Path(grid.results_dir) / grid.name
+        self.work = Path(grid.work_dir)
+
+    # ------------------------------------------------------------------ paths
+    def cell_path(self, cell: Cell) -> Path:
+        return self.results / "cells" / f"{cell.cell_id}.json"
+
+    def dataset_root(self, task: str) -> Path:
+        c = self.grid.collect
+        return self.work / "data" / f"{task}_{c.num_episodes}ep_seed{c.seed}"
+
+    def dataset_repo_id(self, task: str) -> str:
+        c = self.grid.collect
+        return f"local/{task.lower()}_{c.num_episodes}ep_seed{c.seed}"
+
+    def train_dir(self, cell: Cell) -> Path:
+        return self.work / "train" / self.grid.name / cell.cell_id
+
+    # ------------------------------------------------------------------ stages
+    def collect(self, task: str, log: Path) -> float:
+        """Collect the task's demos (a finished collection with the same settings is reused)."""
+        start = time.perf_counter()
+        c = self.grid.collect
+        cmd = [
+            _bin("lerobot-caat-collect"),
+            f"--env.task={task}",
+            f"--num_episodes={c.num_episodes}",
+            f"--seed={c.seed}",
+            f"--dataset.repo_id={self.dataset_repo_id(task)}",
+            f"--dataset.root={self.dataset_root(task)}",
+        ]
+        if c.max_attempts is not None:
+            cmd.append(f"--max_attempts={c.max_attempts}")
+        _run(cmd, log)
+        return time.perf_counter() - start
+
+    def train_command(self, cell: Cell) -> list[str]:
+        """The ``lerobot-train`` command of a cell from scratch (what its JSON records)."""
+        g = self.grid
+        out = self.train_dir(cell)
+        overrides = [f"--policy.{k}={json.dumps(v) if isinstance(v, bool) else v}"
+                     for k, v in METHODS[cell.method][1].items()]
+        episodes = ",".join(str(i) for i in range(cell.demos))
+        return [
+            _bin("lerobot-train"),
+            f"--config_path={g.policy_config}",
+            f"--dataset.repo_id={self.dataset_repo_id(cell.task)}",
+            f"--dataset.root={self.dataset_root(cell.task)}",
+            f"--dataset.episodes=[{episodes}]",
+            *overrides,
+            f"--seed={cell.seed}",
+            f"--steps={g.steps}",
+            f"--batch_size={g.batch_size}",
+            f"--save_freq={g.save_freq}",
+            f"--log_freq={max(1, g.save_freq // 3)}",
+            f"--num_workers={g.num_workers}",
+            f"--output_dir={out}",
+            "--policy.push_to_hub=false",
+            "--wandb.enable=false",
+        ]
+
+    def train(self, cell: Cell, log: Path) -> float:
+        start = time.perf_counter()
+        out = self.train_dir(cell)
+        final = out / "checkpoints" / f"{self.grid.steps:06d}" / "pretrained_model"
+        if final.exists():
+            return 0.0
+        last = out / "checkpoints" / "last"
+        if last.exists():  # interrupted: continue from the last checkpoint
+            config = last / "pretrained_model" / "train_config.json"
+            _run([_bin("lerobot-train"), f"--config_path={config}", "--resume=true"], log)
+        else:
+            if out.exists():  # started but never checkpointed: start over
+                shutil.rmtree(out)
+            _run(self.train_command(cell), log)
+        return time.perf_counter() - start
+
+    def evaluate(self, cell: Cell, progress: bool = True) -> dict:
+        import lerobot.scripts.lerobot_eval as lerobot_eval
+
+        from lerobot_caat.bench.evaluate import ABLATION_NONE, evaluate, load_policy
+        from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
+
+        # LeRobot's rollout draws a progress bar per batch unless it believes it runs under SLURM.
+        lerobot_eval.inside_slurm = lambda: True
+        g, e = self.grid, self.grid.eval
+        env_cfg = CaatTactileEnvConfig(task=cell.task)
+        ckpt_steps = g.checkpoint_steps()
+        ranked = ckpt_steps[-g.rank_checkpoints :]
+        to_eval = ckpt_steps if g.curve_checkpoints else ranked
+        ablations = e.ablations if cell.uses_tactile else []
+        total = len(to_eval) * e.n_episodes + len(ablations) * e.ablation_episodes
+        bar = tqdm(total=total, desc=f"eval {cell.cell_id}", unit="ep", disable=not progress)
+        checkpoints, ablation_results = {}, {}
+        try:
+            for step in to_eval:
+                path = self.train_dir(cell) / "checkpoints" / f"{step:06d}" / "pretrained_model"
+                loaded = load_policy(path, env_cfg)
+                episodes, secs = evaluate(loaded, env_cfg, e.seeds(), e.batch_size, progress=bar)
+                checkpoints[str(step)] = {"episodes": [asdict(x) for x in episodes], "seconds": secs}
+            for ab in ablations:
+                seeds = e.seeds(e.ablation_episodes)
+                episodes, secs = evaluate(
+                    loaded, env_cfg, seeds, e.batch_size, ablation=ab, donor_seed_offset=e.donor_seed_offset,
+                    progress=bar,
+                )
+                ablation_results[ab] = {
+                    "checkpoint": str(to_eval[-1]),
+                    "episodes": [asdict(x) for x in episodes],
+                    "seconds": secs,
+                }
+        finally:
+            bar.close()
+        assert ABLATION_NONE not in ablation_results
+        return {"ranked_checkpoints": [str(s) for s in ranked], "checkpoints": checkpoints,
+                "ablations": ablation_results}
+
+    # ------------------------------------------------------------------ one cell
+    def run_cell(self, cell: Cell, progress: bool = True) -> Path:
+        """Run one cell unless its JSON exists; returns the JSON's path."""
+        path = self.cell_path(cell)
+        if path.exists():
+            return path
+        log = self.train_dir(cell).with_suffix(".log")
+        started = datetime.now(UTC).isoformat(timespec="seconds")
+        timings = {"collect_s": self.collect(cell.task, log)}
+        timings["train_s"] = self.train(cell, log)
+        t0 = time.perf_counter()
+        evaluation = self.evaluate(cell, progress=progress)
+        timings["eval_s"] = time.perf_counter() - t0
+        result = {
+            "format": CELL_FORMAT,
+            "cell": asdict(cell),
+            "cell_id": cell.cell_id,
+            "method_label": METHODS[cell.method][0],
+            "method_overrides": METHODS[cell.method][1],
+            "grid": self.grid.name,
+            "signature": self.grid.signature_hash(),
+            "config": self.grid.training_signature(),
+            "train_command": self.train_command(cell),
+            "git_commit": _git_commit(),
+            "machine": machine_description(),
+            "started": started,
+            "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+            "timings": timings,
+            "train_log_tail": _train_metrics(log),
+            **evaluation,
+        }
+        _write_json_atomic(path, result)
+        return path
+
+
+def _train_metrics(log: Path) -> list[str]:
+    """The last training log lines with step metrics (loss, contact accuracy, keep ratio)."""
+    if not log.exists():
+        return []
+    lines = [ln.split("ot_train.py:")[-1].strip() for ln in log.read_text().splitlines() if " step:" in ln]
+    return [ln[ln.find("step:") :] for ln in lines[-3:]]
+
+
+def _run_cell_job(grid_path: str, cell: Cell) -> str:
+    """A picklable job for submitit: rebuild the grid from its file and run one cell."""
+    return str(GridRunner(GridConfig.from_json(grid_path)).run_cell(cell, progress=False))
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="lerobot-caat-bench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", required=True, help="grid JSON, e.g. benchmarks/grids/pilot.json")
+    ap.add_argument("--launcher", default="local", choices=["local", "debug", "slurm"],
+                    help="local: in sequence in this process; debug: submitit's in-process executor; "
+                    "slurm: one submitit job per cell")
+    ap.add_argument("--slurm_partition", default=None)
+    ap.add_argument("--slurm_timeout_min", type=int, default=120)
+    ap.add_argument("--only", nargs="*", default=None, help="run only cells whose id contains one of these")
+    ap.add_argument("--max_cells", type=int, default=None, help="stop after running this many cells")
+    ap.add_argument("--dry_run", action="store_true", help="list the cells and which are done")
+    ap.add_argument("--report", action="store_true", help="only regenerate tables and plots")
+    args = ap.parse_args(argv)
+
+    grid = GridConfig.from_json(args.config)
+    runner = GridRunner(grid)
+    if args.report:
+        from lerobot_caat.bench.report import write_report
+
+        print(write_report(runner.results))
+        return
+    cells = grid.cells()
+    if args.only:
+        cells = [c for c in cells if any(s in c.cell_id for s in args.only)]
+    todo = [c for c in cells if not runner.cell_path(c).exists()]
+    if args.dry_run:
+        for c in cells:
+            print(("done  " if runner.cell_path(c).exists() else "todo  ") + c.cell_id)
+        print(f"{len(cells) - len(todo)} of {len(cells)} cells done")
+        return
+    if args.max_cells is not None:
+        todo = todo[: args.max_cells]
+    if args.launcher == "local":
+        with tqdm(total=len(todo), desc=f"grid {grid.name}", unit="cell") as bar:
+            for cell in todo:
+                bar.set_postfix_str(cell.cell_id)
+                runner.run_cell(cell)
+                bar.update()
+    else:
+        import submitit
+
+        folder = Path(grid.work_dir) / "submitit" / grid.name
+        executor = submitit.AutoExecutor(folder=folder, cluster="debug" if args.launcher == "debug" else None)
+        if args.launcher == "slurm":
+            executor.update_parameters(slurm_partition=args.slurm_partition, timeout_min=args.slurm_timeout_min,
+                                       cpus_per_task=8, gpus_per_node=1, name=f"caat-{grid.name}")
+        jobs = [executor.submit(_run_cell_job, str(Path(args.config).resolve()), c) for c in todo]
+        for job in tqdm(jobs, desc=f"grid {grid.name}", unit="cell"):
+            job.result()
+    from lerobot_caat.bench.report import write_report
+
+    print(write_report(runner.results))
+
+
+if __name__ == "__main__":
+    main()
