@@ -16,6 +16,7 @@ import json
 import statistics
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import torch
 from lerobot.configs.policies import PreTrainedConfig
@@ -51,7 +52,7 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], help="policy field overrides, e.g. use_tactile=false")
     args = ap.parse_args()
 
-    policy_json = json.load(open(args.config))["policy"]
+    policy_json = json.loads(Path(args.config).read_text())["policy"]
     policy_type = policy_json.pop("type")
     for item in args.set:
         key, value = item.split("=", 1)
@@ -75,7 +76,9 @@ def main() -> None:
             module = policy.get_submodule(path)
         except AttributeError:
             continue
-        module.register_forward_pre_hook(lambda m, a, label=label: starts.__setitem__(label, time.perf_counter()))
+        module.register_forward_pre_hook(
+            lambda m, a, label=label: starts.__setitem__(label, time.perf_counter())
+        )
         module.register_forward_hook(
             lambda m, a, o, label=label: forward_time.__setitem__(
                 label, forward_time[label] + time.perf_counter() - starts[label]
@@ -124,8 +127,10 @@ def main() -> None:
         samples["backward + optimizer"].append(t4 - t3)
         samples["whole step"].append(t4 - t0)
 
-    print(f"config {args.config} {' '.join(args.set)} batch {args.batch}, {args.steps} steps, "
-          f"torch threads {torch.get_num_threads()}")
+    print(
+        f"config {args.config} {' '.join(args.set)} batch {args.batch}, {args.steps} steps, "
+        f"torch threads {torch.get_num_threads()}"
+    )
     print("| part | median ms | share of step |")
     print("|---|---:|---:|")
     whole = statistics.median(samples["whole step"])

@@ -22,7 +22,10 @@ METHODS: dict[str, tuple[str, dict[str, object]]] = {
         "CAAT (numerical) + DTM",
         {"fusion": "caat", "scaling": "numerical", "tactile_masking": True},
     ),
-    "caat_binary_dtm": ("CAAT (binary) + DTM", {"fusion": "caat", "scaling": "binary", "tactile_masking": True}),
+    "caat_binary_dtm": (
+        "CAAT (binary) + DTM",
+        {"fusion": "caat", "scaling": "binary", "tactile_masking": True},
+    ),
     "caat_learnable_dtm": (
         "CAAT (learnable) + DTM",
         {"fusion": "caat", "scaling": "learnable", "tactile_masking": True},
@@ -62,6 +65,7 @@ class EvalSpec:
     ablations: list[str] = field(default_factory=lambda: list(ABLATIONS))  # tactile policies only
     ablation_episodes: int = 100  # first episodes of the same seeds, on the last checkpoint
     donor_seed_offset: int = 500_000  # shuffled ablation: touch from the expert at seed + offset
+    episode_length: int | None = None  # None: the env's (grid.env or the task's default)
 
     def seeds(self, n: int | None = None) -> list[int]:
         return list(range(self.seed_start, self.seed_start + (n or self.n_episodes)))
@@ -75,6 +79,8 @@ class GridConfig:
     methods: list[str]
     demos: list[int]  # demo budgets (episodes of the task's collection, first N)
     train_seeds: list[int]  # lerobot-train --seed values (torch init and data order)
+    policy_overrides: dict[str, object] = field(default_factory=dict)  # --policy.* for every method
+    env: dict[str, object] = field(default_factory=dict)  # caat_tactile env options (collection and eval)
     steps: int = 1200
     batch_size: int = 16
     save_freq: int = 300  # checkpoints: the learning curve and the checkpoints ranked over
@@ -85,6 +91,7 @@ class GridConfig:
     curve_checkpoints: bool = False  # also evaluate every earlier checkpoint (learning curve)
     results_dir: str = "benchmarks/results"
     work_dir: str = "outputs/bench"  # datasets and training runs (not committed)
+    figures_dir: str = "docs/results"  # plots go to figures_dir/<name>/ (needs the viz extra)
 
     @classmethod
     def from_json(cls, path: str | Path) -> GridConfig:
@@ -127,6 +134,17 @@ class GridConfig:
                 f"grid.rank_checkpoints={self.rank_checkpoints}: expected 1..{self.steps // self.save_freq} "
                 "(the number of checkpoints saved)."
             )
+        from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
+
+        valid_env = set(CaatTactileEnvConfig.__dataclass_fields__) - {"task", "features", "features_map"}
+        bad_env = sorted(set(self.env) - valid_env)
+        if bad_env:
+            raise ValueError(
+                f"grid.env: unknown caat_tactile option(s) {bad_env}; valid: {sorted(valid_env)}."
+            )
+        clash = sorted(set(self.policy_overrides) & {k for m in self.methods for k in METHODS[m][1]})
+        if clash:
+            raise ValueError(f"grid.policy_overrides sets {clash}, which the methods define; remove them.")
         demo_seeds = self.collect.seed_range()
         for seeds, what in (
             (self.eval.seeds(), "eval seeds"),
@@ -146,6 +164,14 @@ class GridConfig:
                     "eval.seed_start so that evaluation never sees a training episode."
                 )
 
+    def env_config(self, task: str, evaluation: bool = False):
+        from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
+
+        options = dict(self.env)
+        if evaluation and self.eval.episode_length is not None:
+            options["episode_length"] = self.eval.episode_length
+        return CaatTactileEnvConfig(task=task, **options)
+
     def checkpoint_steps(self) -> list[int]:
         return list(range(self.save_freq, self.steps + 1, self.save_freq))
 
@@ -164,6 +190,8 @@ class GridConfig:
         return {
             "policy_preset": preset.get("policy", {}),
             "policy_config": self.policy_config,
+            "policy_overrides": self.policy_overrides,
+            "env": self.env,
             "steps": self.steps,
             "batch_size": self.batch_size,
             "save_freq": self.save_freq,

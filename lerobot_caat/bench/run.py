@@ -40,7 +40,11 @@ CELL_FORMAT = 1
 def _git_commit() -> str:
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(__file__).parent,
         )
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
@@ -74,6 +78,11 @@ def _write_json_atomic(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def _cli_value(value: object) -> str:
+    """A value as draccus reads it on the command line (JSON for booleans, None and lists)."""
+    return value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
+
+
 def _bin(name: str) -> str:
     """A console script of this environment (next to the running interpreter), else from PATH."""
     local = Path(sys.executable).parent / name
@@ -95,6 +104,7 @@ class GridRunner:
         self.grid = grid
         self.results = Path(grid.results_dir) / grid.name
         self.work = Path(grid.work_dir)
+        self.figures = Path(grid.figures_dir) / grid.name
 
     # ------------------------------------------------------------------ paths
     def cell_path(self, cell: Cell) -> Path:
@@ -116,6 +126,8 @@ class GridRunner:
         """Collect the task's demos (a finished collection with the same settings is reused)."""
         start = time.perf_counter()
         c = self.grid.collect
+        root = self.dataset_root(task)
+        existed = (root / "meta" / "caat_collect.json").exists()
         cmd = [
             _bin("lerobot-caat-collect"),
             f"--env.task={task}",
@@ -123,18 +135,35 @@ class GridRunner:
             f"--seed={c.seed}",
             f"--dataset.repo_id={self.dataset_repo_id(task)}",
             f"--dataset.root={self.dataset_root(task)}",
+            *(f"--env.{k}={_cli_value(v)}" for k, v in self.grid.env.items()),
         ]
         if c.max_attempts is not None:
             cmd.append(f"--max_attempts={c.max_attempts}")
         _run(cmd, log)
-        return time.perf_counter() - start
+        seconds = time.perf_counter() - start
+        if not existed:  # a real collection: keep its cost for the performance table
+            info = json.loads((root / "meta" / "info.json").read_text())
+            _write_json_atomic(
+                self.results / "collections" / f"{root.name}.json",
+                {
+                    "task": task,
+                    "seconds": seconds,
+                    "episodes": info["total_episodes"],
+                    "frames": info["total_frames"],
+                    "command": cmd,
+                    "machine": machine_description(),
+                    "date": datetime.now(UTC).isoformat(timespec="seconds"),
+                    "git_commit": _git_commit(),
+                },
+            )
+        return seconds
 
     def train_command(self, cell: Cell) -> list[str]:
         """The ``lerobot-train`` command of a cell from scratch (what its JSON records)."""
         g = self.grid
         out = self.train_dir(cell)
-        overrides = [f"--policy.{k}={json.dumps(v) if isinstance(v, bool) else v}"
-                     for k, v in METHODS[cell.method][1].items()]
+        settings = {**g.policy_overrides, **METHODS[cell.method][1]}
+        overrides = [f"--policy.{k}={_cli_value(v)}" for k, v in settings.items()]
         episodes = ",".join(str(i) for i in range(cell.demos))
         return [
             _bin("lerobot-train"),
@@ -174,12 +203,11 @@ class GridRunner:
         import lerobot.scripts.lerobot_eval as lerobot_eval
 
         from lerobot_caat.bench.evaluate import ABLATION_NONE, evaluate, load_policy
-        from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
 
         # LeRobot's rollout draws a progress bar per batch unless it believes it runs under SLURM.
         lerobot_eval.inside_slurm = lambda: True
         g, e = self.grid, self.grid.eval
-        env_cfg = CaatTactileEnvConfig(task=cell.task)
+        env_cfg = g.env_config(cell.task, evaluation=True)
         ckpt_steps = g.checkpoint_steps()
         ranked = ckpt_steps[-g.rank_checkpoints :]
         to_eval = ckpt_steps if g.curve_checkpoints else ranked
@@ -196,7 +224,12 @@ class GridRunner:
             for ab in ablations:
                 seeds = e.seeds(e.ablation_episodes)
                 episodes, secs = evaluate(
-                    loaded, env_cfg, seeds, e.batch_size, ablation=ab, donor_seed_offset=e.donor_seed_offset,
+                    loaded,
+                    env_cfg,
+                    seeds,
+                    e.batch_size,
+                    ablation=ab,
+                    donor_seed_offset=e.donor_seed_offset,
                     progress=bar,
                 )
                 ablation_results[ab] = {
@@ -207,8 +240,11 @@ class GridRunner:
         finally:
             bar.close()
         assert ABLATION_NONE not in ablation_results
-        return {"ranked_checkpoints": [str(s) for s in ranked], "checkpoints": checkpoints,
-                "ablations": ablation_results}
+        return {
+            "ranked_checkpoints": [str(s) for s in ranked],
+            "checkpoints": checkpoints,
+            "ablations": ablation_results,
+        }
 
     # ------------------------------------------------------------------ one cell
     def run_cell(self, cell: Cell, progress: bool = True) -> Path:
@@ -259,12 +295,17 @@ def _run_cell_job(grid_path: str, cell: Cell) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="lerobot-caat-bench", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="lerobot-caat-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--config", required=True, help="grid JSON, e.g. benchmarks/grids/pilot.json")
-    ap.add_argument("--launcher", default="local", choices=["local", "debug", "slurm"],
-                    help="local: in sequence in this process; debug: submitit's in-process executor; "
-                    "slurm: one submitit job per cell")
+    ap.add_argument(
+        "--launcher",
+        default="local",
+        choices=["local", "debug", "slurm"],
+        help="local: in sequence in this process; debug: submitit's in-process executor; "
+        "slurm: one submitit job per cell",
+    )
     ap.add_argument("--slurm_partition", default=None)
     ap.add_argument("--slurm_timeout_min", type=int, default=120)
     ap.add_argument("--only", nargs="*", default=None, help="run only cells whose id contains one of these")
@@ -278,7 +319,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.report:
         from lerobot_caat.bench.report import write_report
 
-        print(write_report(runner.results))
+        print(write_report(runner.results, runner.figures))
         return
     cells = grid.cells()
     if args.only:
@@ -303,14 +344,19 @@ def main(argv: list[str] | None = None) -> None:
         folder = Path(grid.work_dir) / "submitit" / grid.name
         executor = submitit.AutoExecutor(folder=folder, cluster="debug" if args.launcher == "debug" else None)
         if args.launcher == "slurm":
-            executor.update_parameters(slurm_partition=args.slurm_partition, timeout_min=args.slurm_timeout_min,
-                                       cpus_per_task=8, gpus_per_node=1, name=f"caat-{grid.name}")
+            executor.update_parameters(
+                slurm_partition=args.slurm_partition,
+                timeout_min=args.slurm_timeout_min,
+                cpus_per_task=8,
+                gpus_per_node=1,
+                name=f"caat-{grid.name}",
+            )
         jobs = [executor.submit(_run_cell_job, str(Path(args.config).resolve()), c) for c in todo]
         for job in tqdm(jobs, desc=f"grid {grid.name}", unit="cell"):
             job.result()
     from lerobot_caat.bench.report import write_report
 
-    print(write_report(runner.results))
+    print(write_report(runner.results, runner.figures))
 
 
 if __name__ == "__main__":

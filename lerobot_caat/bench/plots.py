@@ -1,0 +1,213 @@
+"""Matplotlib figures of a grid (needs the ``viz`` extra): what the paper shows as tables and curves.
+
+- ``success_by_task.png``: success per task and method with 95% Wilson intervals (the paper's Table 1), at
+  each task's largest demo budget;
+- ``data_efficiency.png``: success vs demo budget per method (Fig. 4), one panel per task;
+- ``dtm_ablation.png``: each fusion with and without Dynamic Tactile Masking (Table 3), where both exist;
+- ``touch_use.png``: peak vs required grip force per evaluation episode, one panel per method (lift tasks);
+- ``tactile_ablations.png``: success with real, frozen and shuffled touch for every tactile policy;
+- ``learning_curve.png``: success vs training step per method (cells evaluated at every checkpoint).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+from lerobot_caat.bench.grid import METHODS
+from lerobot_caat.bench.stats import wilson_interval
+
+DTM_PAIRS = {"concat_dtm": "concat", "gate_dtm": "gate", "caat_numerical_dtm": "caat_numerical"}
+
+
+def _pool(cells) -> tuple[float, float, float]:
+    k = sum(c.successes()[0] for c in cells)
+    n = sum(c.successes()[1] for c in cells)
+    lo, hi = wilson_interval(k, n)
+    return k / n, lo, hi
+
+
+def _order(methods) -> list[str]:
+    return [m for m in METHODS if m in methods]
+
+
+def _bars(ax, labels, values, los, his, colors=None):
+    x = range(len(labels))
+    err = [
+        [max(0.0, v - lo) for v, lo in zip(values, los, strict=True)],
+        [max(0.0, hi - v) for v, hi in zip(values, his, strict=True)],
+    ]
+    ax.bar(
+        x,
+        [100 * v for v in values],
+        yerr=[[100 * e for e in err[0]], [100 * e for e in err[1]]],
+        capsize=4,
+        color=colors,
+    )
+    ax.set_xticks(list(x), labels, rotation=20, ha="right", fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("success %")
+
+
+def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    tasks = sorted({k[0] for k in groups})
+    cmap = plt.get_cmap("tab10")
+    color = {m: cmap(i % 10) for i, m in enumerate(METHODS)}
+
+    def save(fig, name):
+        path = out / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+
+    # Success per task at the largest budget.
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        demos = max(k[1] for k in groups if k[0] == task)
+        methods = _order({k[2] for k in groups if k[:2] == (task, demos)})
+        stats = [_pool(groups[(task, demos, m)]) for m in methods]
+        _bars(
+            ax,
+            [METHODS[m][0] for m in methods],
+            [s[0] for s in stats],
+            [s[1] for s in stats],
+            [s[2] for s in stats],
+            [color[m] for m in methods],
+        )
+        ax.set_title(f"{task}, {demos} demos", fontsize=10)
+    save(fig, "success_by_task.png")
+
+    # Data efficiency.
+    budgets = {task: sorted({k[1] for k in groups if k[0] == task}) for task in tasks}
+    if any(len(b) > 1 for b in budgets.values()):
+        fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
+        for ax, task in zip(axes[0], tasks, strict=True):
+            for m in _order({k[2] for k in groups if k[0] == task}):
+                pts = [(d, _pool(groups[(task, d, m)])) for d in budgets[task] if (task, d, m) in groups]
+                if len(pts) < 2:
+                    continue
+                xs = [d for d, _ in pts]
+                ys = [100 * s[0] for _, s in pts]
+                err = [
+                    [100 * max(0.0, s[0] - s[1]) for _, s in pts],
+                    [100 * max(0.0, s[2] - s[0]) for _, s in pts],
+                ]
+                ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=METHODS[m][0], color=color[m])
+            ax.set_xlabel("demonstrations")
+            ax.set_ylabel("success %")
+            ax.set_ylim(0, 100)
+            ax.set_title(task, fontsize=10)
+            ax.legend(fontsize=7)
+        save(fig, "data_efficiency.png")
+
+    # DTM ablation.
+    pairs = [
+        (task, d, with_dtm, without)
+        for (task, d, with_dtm) in groups
+        for without in [DTM_PAIRS.get(with_dtm)]
+        if without and (task, d, without) in groups
+    ]
+    if pairs:
+        fig, ax = plt.subplots(figsize=(1.6 * len(pairs) + 2, 3.6))
+        labels, vals, los, his, cols = [], [], [], [], []
+        for task, d, a, b in sorted(pairs):
+            for m in (b, a):
+                v, lo, hi = _pool(groups[(task, d, m)])
+                labels.append(f"{METHODS[m][0]}\n{task} {d}")
+                vals.append(v)
+                los.append(lo)
+                his.append(hi)
+                cols.append(color[m])
+        _bars(ax, labels, vals, los, his, cols)
+        ax.set_title("Dynamic Tactile Masking on / off")
+        save(fig, "dtm_ablation.png")
+
+    # Touch use: peak vs required grip force per episode.
+    lift = [
+        (k, cs)
+        for k, cs in groups.items()
+        if cs[0].ranked_episodes()[0] and "required_grip_force" in cs[0].ranked_episodes()[0][0]["metrics"]
+    ]
+    if lift:
+        task, demos = sorted({(k[0], k[1]) for k, _ in lift}, key=lambda x: -x[1])[0]
+        panels = [(k, cs) for k, cs in lift if k[:2] == (task, demos)]
+        panels.sort(key=lambda kc: list(METHODS).index(kc[0][2]))
+        fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.4), squeeze=False, sharey=True)
+        for ax, (k, cs) in zip(axes[0], panels, strict=True):
+            eps = [e for c in cs for e in c.ranked_episodes()[-1]]
+            for ok, mark in ((True, "o"), (False, "x")):
+                pts = [
+                    (e["metrics"]["required_grip_force"], e["metrics"]["peak_grip_force"])
+                    for e in eps
+                    if e["success"] == ok
+                ]
+                if pts:
+                    ax.scatter(
+                        *zip(*pts, strict=True),
+                        s=8,
+                        marker=mark,
+                        alpha=0.6,
+                        label="success" if ok else "failure",
+                        color=color[k[2]] if ok else "k",
+                    )
+            hi = max(max(e["metrics"]["required_grip_force"], 1e-3) for e in eps)
+            ax.plot([0, hi], [0, hi], "--", color="grey", lw=0.8)
+            ax.set_title(f"{METHODS[k[2]][0]}", fontsize=9)
+            ax.set_xlabel("required grip force (N)")
+            ax.legend(fontsize=7)
+        axes[0][0].set_ylabel("peak grip force (N)")
+        fig.suptitle(f"{task}, {demos} demos, last checkpoint", fontsize=10)
+        save(fig, "touch_use.png")
+
+    # Tactile ablations.
+    if ablation_rows:
+        by_key = defaultdict(dict)
+        for key, ab, normal, ablated in ablation_rows:
+            by_key[key]["real touch"] = normal
+            by_key[key][ab] = ablated
+        keys = sorted(by_key, key=lambda k: (k[0], -k[1], list(METHODS).index(k[2])))
+        conditions = ["real touch", "frozen", "shuffled"]
+        fig, ax = plt.subplots(figsize=(2.2 * len(keys) + 2, 3.6))
+        width = 0.8 / len(conditions)
+        for j, cond in enumerate(conditions):
+            xs = [i + j * width for i in range(len(keys))]
+            ax.bar(xs, [100 * by_key[k].get(cond, float("nan")) for k in keys], width, label=cond)
+        ax.set_xticks(
+            [i + width for i in range(len(keys))],
+            [f"{METHODS[k[2]][0]}\n{k[0]} {k[1]}" for k in keys],
+            fontsize=7,
+        )
+        ax.set_ylabel("success %")
+        ax.set_ylim(0, 100)
+        ax.legend(fontsize=8)
+        ax.set_title("Success with the tactile input ablated at evaluation (same episodes)")
+        save(fig, "tactile_ablations.png")
+
+    # Learning curve (cells evaluated at more than the ranked checkpoints).
+    curve = [c for c in cells if len(c.data["checkpoints"]) > len(c.data["ranked_checkpoints"])]
+    if curve:
+        fig, ax = plt.subplots(figsize=(5, 3.6))
+        by_method = defaultdict(list)
+        for c in curve:
+            by_method[(c.data["cell"]["task"], c.data["cell"]["demos"], c.data["cell"]["method"])].append(c)
+        for (task, d, m), cs in sorted(by_method.items()):
+            steps = sorted({int(s) for c in cs for s in c.data["checkpoints"]})
+            ys = []
+            for s in steps:
+                eps = [e for c in cs for e in c.data["checkpoints"].get(str(s), {"episodes": []})["episodes"]]
+                ys.append(100 * sum(e["success"] for e in eps) / max(1, len(eps)))
+            ax.plot(steps, ys, marker="o", label=f"{METHODS[m][0]} ({task}, {d})", color=color[m])
+        ax.set_xlabel("training step")
+        ax.set_ylabel("success %")
+        ax.set_ylim(0, 100)
+        ax.legend(fontsize=7)
+        save(fig, "learning_curve.png")
+    return written

@@ -1,0 +1,295 @@
+"""Tables and plots from a grid's cell JSONs (``lerobot-caat-bench --config=... --report``).
+
+Success of a cell is averaged over its ranked checkpoints (the last ``rank_checkpoints``) and evaluation
+episodes; a method's success pools its training seeds. Intervals are 95%: Wilson on the pooled episode
+outcomes (per cell and per method), and for paired differences between two methods a normal interval over
+evaluation episodes, where each episode's score is the method's success on that env seed averaged over its
+training seeds and ranked checkpoints (the same seeds for every method, so episode difficulty cancels).
+The pooled Wilson interval treats checkpoints and seeds as independent draws; with 2 seeds the spread
+between seeds is shown per cell rather than folded into one interval.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot_caat.bench.grid import METHODS
+from lerobot_caat.bench.stats import paired_difference, pearson, wilson_interval
+
+# Headline touch-use metric per task family (lower is better except the correlation).
+TOUCH_METRICS = {
+    "grip_force_ratio": "peak/required grip force (median)",
+    "insertion_offset_error": "insertion offset error at the rim, mm (median)",
+    "release_gap": "release gap, mm (median)",
+}
+MM_METRICS = {"insertion_offset_error", "release_gap"}
+
+
+@dataclass
+class CellResult:
+    data: dict
+    # seed -> mean success over ranked checkpoints
+    per_seed: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def key(self) -> tuple[str, int, str]:
+        c = self.data["cell"]
+        return c["task"], c["demos"], c["method"]
+
+    def ranked_episodes(self) -> list[list[dict]]:
+        return [self.data["checkpoints"][s]["episodes"] for s in self.data["ranked_checkpoints"]]
+
+    def successes(self) -> tuple[int, int]:
+        eps = [e for ck in self.ranked_episodes() for e in ck]
+        return sum(e["success"] for e in eps), len(eps)
+
+    def episode_scores(self) -> dict[int, float]:
+        """Env seed -> success averaged over the ranked checkpoints."""
+        scores: dict[int, list[float]] = defaultdict(list)
+        for ck in self.ranked_episodes():
+            for e in ck:
+                scores[e["seed"]].append(float(e["success"]))
+        return {s: sum(v) / len(v) for s, v in scores.items()}
+
+
+def load_cells(results: Path) -> list[CellResult]:
+    cells = []
+    for path in sorted((results / "cells").glob("*.json")):
+        cells.append(CellResult(json.loads(path.read_text())))
+    return cells
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def _interval(lo: float, hi: float) -> str:
+    return f"[{_pct(lo)}, {_pct(hi)}]"
+
+
+def _method_order(methods) -> list[str]:
+    return [m for m in METHODS if m in methods]
+
+
+def _group(cells: list[CellResult]) -> dict[tuple[str, int, str], list[CellResult]]:
+    groups: dict[tuple[str, int, str], list[CellResult]] = defaultdict(list)
+    for c in cells:
+        groups[c.key].append(c)
+    return groups
+
+
+def _pooled_scores(cells: list[CellResult]) -> dict[int, float]:
+    """Env seed -> success averaged over every cell (training seed) and ranked checkpoint."""
+    per_seed: dict[int, list[float]] = defaultdict(list)
+    for c in cells:
+        for s, v in c.episode_scores().items():
+            per_seed[s].append(v)
+    return {s: sum(v) / len(v) for s, v in per_seed.items()}
+
+
+def _touch_summary(cells: list[CellResult]) -> str:
+    eps = [e for c in cells for ck in c.ranked_episodes() for e in ck]
+    if not eps:
+        return ""
+    metrics = eps[0]["metrics"]
+    for name, label in TOUCH_METRICS.items():
+        if name not in metrics:
+            continue
+        values = [e["metrics"][name] for e in eps if name in e["metrics"]]
+        med = statistics.median(values) * (1000 if name in MM_METRICS else 1)
+        text = f"{label.split(' (')[0]} {med:.2f}"
+        if name == "grip_force_ratio":
+            r = pearson(
+                [e["metrics"]["peak_grip_force"] for e in eps],
+                [e["metrics"]["required_grip_force"] for e in eps],
+            )
+            text += f", corr(peak, required) {r:.2f}" if r is not None else ""
+        return text
+    return ""
+
+
+def _ablation_rows(cells: list[CellResult]) -> list[tuple[str, float, float, float, float, float, int]]:
+    """(ablation, normal success, ablated success, drop, lo, hi) on the same seeds and checkpoint."""
+    rows = []
+    names = sorted({a for c in cells for a in c.data.get("ablations", {})})
+    for ab in names:
+        normal_scores: dict[int, list[float]] = defaultdict(list)
+        ablated_scores: dict[int, list[float]] = defaultdict(list)
+        for c in cells:
+            entry = c.data["ablations"].get(ab)
+            if entry is None:
+                continue
+            normal = {
+                e["seed"]: float(e["success"]) for e in c.data["checkpoints"][entry["checkpoint"]]["episodes"]
+            }
+            for e in entry["episodes"]:
+                normal_scores[e["seed"]].append(normal[e["seed"]])
+                ablated_scores[e["seed"]].append(float(e["success"]))
+        seeds = sorted(ablated_scores)
+        a = [statistics.mean(normal_scores[s]) for s in seeds]
+        b = [statistics.mean(ablated_scores[s]) for s in seeds]
+        mean, lo, hi = paired_difference(a, b)
+        rows.append((ab, statistics.mean(a), statistics.mean(b), mean, lo, hi, len(seeds)))
+    return rows
+
+
+def performance_table(results: Path, cells: list[CellResult]) -> list[str]:
+    """Collection episodes/s, end-to-end training samples/s and evaluation episodes/s, from the JSONs."""
+    lines = ["", "## Performance (wall clock of the grid's own runs)", ""]
+    collections = sorted((results / "collections").glob("*.json"))
+    if collections:
+        lines += ["| collection | episodes | frames | seconds | episodes/s |", "|---|---:|---:|---:|---:|"]
+        for path in collections:
+            c = json.loads(path.read_text())
+            lines.append(
+                f"| {path.stem} | {c['episodes']} | {c['frames']} | {c['seconds']:.0f} | "
+                f"{c['episodes'] / c['seconds']:.2f} |"
+            )
+        lines.append("")
+    lines += [
+        "| method | cells | train s (median) | training samples/s (lerobot-train end to end) | "
+        "eval episodes/s | cell minutes (median) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    by_method: dict[str, list[CellResult]] = defaultdict(list)
+    for c in cells:
+        if c.data["timings"]["train_s"] > 0:  # a cell whose training ran in an earlier attempt has no time
+            by_method[c.data["cell"]["method"]].append(c)
+    for method in _method_order(by_method):
+        cs = by_method[method]
+        sig = cs[0].data["config"]
+        samples = [sig["steps"] * sig["batch_size"] / c.data["timings"]["train_s"] for c in cs]
+        eval_eps = sum(
+            len(r["episodes"])
+            for c in cs
+            for r in (*c.data["checkpoints"].values(), *c.data["ablations"].values())
+        )
+        eval_s = sum(
+            r["seconds"] for c in cs for r in (*c.data["checkpoints"].values(), *c.data["ablations"].values())
+        )
+        minutes = statistics.median(sum(c.data["timings"].values()) / 60 for c in cs)
+        lines.append(
+            f"| {METHODS[method][0]} | {len(cs)} | "
+            f"{statistics.median(c.data['timings']['train_s'] for c in cs):.0f} | "
+            f"{statistics.median(samples):.1f} | {eval_eps / eval_s:.2f} | {minutes:.1f} |"
+        )
+    return lines
+
+
+def write_report(results: Path, figures: Path | None = None) -> str:
+    """Write ``results.md`` and ``results.csv`` (and plots) for one grid; returns the Markdown."""
+    results = Path(results)
+    cells = load_cells(results)
+    if not cells:
+        return f"no finished cells under {results / 'cells'}"
+    groups = _group(cells)
+    lines = [f"# Grid `{results.name}`", ""]
+    commits = sorted({c.data["git_commit"] for c in cells})
+    signatures = sorted({c.data["signature"] for c in cells})
+    machines = sorted(
+        {
+            f"{c.data['machine']['processor']} x{c.data['machine']['cpu_count']}"
+            f"{' + ' + c.data['machine']['cuda'] if c.data['machine']['cuda'] else ''}"
+            for c in cells
+        }
+    )
+    dates = sorted(c.data["finished"][:10] for c in cells)
+    lines += [
+        f"{len(cells)} cells, finished {dates[0]} .. {dates[-1]}; code {', '.join(commits)}; "
+        f"grid settings {', '.join(signatures)}{' (MIXED: cells come from different settings)' if len(signatures) > 1 else ''}; "
+        f"machine {', '.join(machines)}.",
+        "",
+        "## Success per method (ranked checkpoints x training seeds x evaluation episodes)",
+        "",
+        "| task | demos | method | seeds | success % | 95% Wilson | per seed % | touch use |",
+        "|---|---:|---|---:|---:|---|---|---|",
+    ]
+    csv_rows = []
+    for task, demos, method in sorted(
+        groups, key=lambda k: (k[0], -k[1], _method_order(METHODS).index(k[2]))
+    ):
+        cs = groups[(task, demos, method)]
+        k = sum(c.successes()[0] for c in cs)
+        n = sum(c.successes()[1] for c in cs)
+        lo, hi = wilson_interval(k, n)
+        per_seed = ", ".join(
+            f"{c.data['cell']['seed']}: {_pct(c.successes()[0] / c.successes()[1])}"
+            for c in sorted(cs, key=lambda c: c.data["cell"]["seed"])
+        )
+        touch = _touch_summary(cs)
+        lines.append(
+            f"| {task} | {demos} | {METHODS[method][0]} | {len(cs)} | {_pct(k / n)} | "
+            f"{_interval(lo, hi)} | {per_seed} | {touch} |"
+        )
+        csv_rows.append(
+            {
+                "task": task,
+                "demos": demos,
+                "method": method,
+                "seeds": len(cs),
+                "episodes": n,
+                "success": k / n,
+                "wilson_lo": lo,
+                "wilson_hi": hi,
+            }
+        )
+
+    # Paired differences against every other method of the same task and budget.
+    lines += [
+        "",
+        "## Paired differences (same evaluation episodes)",
+        "",
+        "| task | demos | method | minus | difference (points) | 95% interval | episodes |",
+        "|---|---:|---|---|---:|---|---:|",
+    ]
+    by_setting: dict[tuple[str, int], list[str]] = defaultdict(list)
+    for task, demos, method in groups:
+        by_setting[(task, demos)].append(method)
+    for (task, demos), methods in sorted(by_setting.items(), key=lambda kv: (kv[0][0], -kv[0][1])):
+        ordered = _method_order(methods)
+        for i, a in enumerate(ordered):
+            for b in ordered[:i]:
+                sa, sb = _pooled_scores(groups[(task, demos, a)]), _pooled_scores(groups[(task, demos, b)])
+                seeds = sorted(set(sa) & set(sb))
+                mean, lo, hi = paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds])
+                lines.append(
+                    f"| {task} | {demos} | {METHODS[a][0]} | {METHODS[b][0]} | {100 * mean:+.1f} | "
+                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(seeds)} |"
+                )
+
+    # Touch ablations.
+    lines += [
+        "",
+        "## Touch ablations at evaluation (last checkpoint, same episodes)",
+        "",
+        "| task | demos | method | ablation | success % | ablated % | drop (points) | 95% interval | episodes |",
+        "|---|---:|---|---|---:|---:|---:|---|---:|",
+    ]
+    ablation_plot = []
+    for key in sorted(groups, key=lambda k: (k[0], -k[1], _method_order(METHODS).index(k[2]))):
+        for ab, normal, ablated, drop, lo, hi, n in _ablation_rows(groups[key]):
+            task, demos, method = key
+            lines.append(
+                f"| {task} | {demos} | {METHODS[method][0]} | {ab} | {_pct(normal)} | {_pct(ablated)} | "
+                f"{100 * drop:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | {n} |"
+            )
+            ablation_plot.append((key, ab, normal, ablated))
+
+    lines += performance_table(results, cells)
+
+    md = "\n".join(lines) + "\n"
+    (results / "results.md").write_text(md)
+    with (results / "results.csv").open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(csv_rows[0]))
+        writer.writeheader()
+        writer.writerows(csv_rows)
+    if figures is not None:
+        from lerobot_caat.bench.plots import write_plots
+
+        write_plots(cells, groups, Path(figures), ablation_plot)
+    return md

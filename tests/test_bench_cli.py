@@ -1,0 +1,154 @@
+"""Benchmark harness end to end: tactile ablation wrappers on real MuJoCo, and `lerobot-caat-bench` over a tiny
+grid (real lerobot-caat-collect, real lerobot-train, LeRobot's rollout) through submitit's debug executor."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import json  # noqa: E402
+import shutil  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from caat_test_utils import TINY_ACT_ARGS, run_cli  # noqa: E402
+
+from lerobot_caat.bench.evaluate import EpisodeInfoRecorder, TactileAblation  # noqa: E402
+from lerobot_caat.envs.configuration_caat_tactile import TACTILE_SENSORS  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL_ENV = {"observation_height": 32, "observation_width": 32, "tactile_height": 16, "tactile_width": 16}
+
+
+def _env():
+    from lerobot_caat.envs.tactile_env import CaatTactileEnv
+
+    return CaatTactileEnv(task="LiftBottle-v0", **SMALL_ENV)
+
+
+def test_frozen_ablation_shows_only_the_no_contact_reference_and_keeps_the_rest():
+    plain, frozen = _env(), EpisodeInfoRecorder(TactileAblation(_env(), "frozen", 500_000))
+    obs_p, _ = plain.reset(seed=3)
+    obs_f, _ = frozen.reset(seed=3)
+    reference = plain.tactile_reference()
+    expert = plain.task_spec.make_expert(0)  # acts on the real observations, so it grasps the bottle
+    touched = False
+    for _ in range(40):
+        action = expert.act(obs_p)
+        obs_p, *_, info_p = plain.step(action)
+        obs_f, *_, info_f = frozen.step(action)
+        for s in TACTILE_SENSORS:
+            np.testing.assert_array_equal(obs_f["pixels"][s], reference[s])
+            touched |= bool(np.abs(obs_p["pixels"][s].astype(int) - reference[s]).max() > 40)
+        np.testing.assert_array_equal(obs_f["pixels"]["front"], obs_p["pixels"]["front"])
+        np.testing.assert_array_equal(obs_f["agent_pos"], obs_p["agent_pos"])
+    assert touched, "the real sensor never touched: the test would not tell frozen from real"
+    assert frozen.steps == 40 and frozen.last_info["peak_grip_force"] == info_p["peak_grip_force"]
+    assert info_f.keys() == info_p.keys()
+
+
+def test_shuffled_ablation_replays_another_episodes_touch():
+    from lerobot_caat.scripts.collect import expert_seed, run_expert_episode
+
+    donor = run_expert_episode(_env(), 7 + 100, expert_seed(7 + 100, 0), 150)["arrays"]
+    shuffled = TactileAblation(_env(), "shuffled", 100)
+    obs, _ = shuffled.reset(seed=7)
+    n = len(donor[TACTILE_SENSORS[0]])
+    hold = np.concatenate([obs["agent_pos"][:4], [-0.5]]).astype(np.float32)
+    for t in range(n + 3):
+        for s in TACTILE_SENSORS:
+            np.testing.assert_array_equal(obs["pixels"][s], donor[s][min(t, n - 1)])
+        obs, *_ = shuffled.step(hold)
+    with pytest.raises(ValueError, match="ablation mode must be"):
+        TactileAblation(_env(), "blurred", 0)
+
+
+def _grid(tmp_path: Path) -> Path:
+    overrides = {}
+    for arg in TINY_ACT_ARGS:
+        key, value = arg.removeprefix("--policy.").split("=", 1)
+        overrides[key] = value
+    overrides.pop("push_to_hub")
+    grid = {
+        "name": "tiny",
+        "policy_config": str(ROOT / "configs/caat_act_bench_cpu.json"),
+        "policy_overrides": overrides,
+        "env": SMALL_ENV,
+        "tasks": ["LiftBottle-v0"],
+        "methods": ["camera_only", "caat_numerical_dtm"],
+        "demos": [2],
+        "train_seeds": [5],
+        "steps": 4,
+        "batch_size": 4,
+        "save_freq": 2,
+        "rank_checkpoints": 2,
+        "num_workers": 0,
+        "collect": {"num_episodes": 3, "seed": 0},
+        "eval": {"n_episodes": 4, "batch_size": 2, "ablation_episodes": 2, "episode_length": 12},
+        "results_dir": str(tmp_path / "results"),
+        "work_dir": str(tmp_path / "work"),
+        "figures_dir": str(tmp_path / "figures"),
+    }
+    path = tmp_path / "grid.json"
+    path.write_text(json.dumps(grid))
+    return path
+
+
+def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
+    grid = _grid(tmp_path)
+    out = run_cli("lerobot-caat-bench", f"--config={grid}", "--launcher=debug", timeout=900)
+    cells = tmp_path / "results" / "tiny" / "cells"
+    files = [
+        cells / "LiftBottle-v0__camera_only__2demos__seed5.json",
+        cells / "LiftBottle-v0__caat_numerical_dtm__2demos__seed5.json",
+    ]
+    assert sorted(cells.glob("*.json")) == sorted(files)
+    camera, caat = (json.loads(f.read_text()) for f in files)
+    for cell in (camera, caat):
+        assert cell["ranked_checkpoints"] == ["2", "4"]
+        assert set(cell["timings"]) == {"collect_s", "train_s", "eval_s"}
+        assert cell["machine"]["cpu_count"] and cell["git_commit"]
+        assert "--dataset.episodes=[0,1]" in cell["train_command"]
+        for ck in cell["checkpoints"].values():
+            seeds = [e["seed"] for e in ck["episodes"]]
+            assert seeds == list(range(100_000, 100_004))  # the same, disjoint seeds for every method
+            assert all("grip_force_ratio" in e["metrics"] and e["steps"] <= 12 for e in ck["episodes"])
+    assert "--policy.use_tactile=false" in camera["train_command"]
+    assert camera["ablations"] == {}
+    assert set(caat["ablations"]) == {"frozen", "shuffled"}
+    assert [e["seed"] for e in caat["ablations"]["frozen"]["episodes"]] == [100_000, 100_001]
+    assert "Paired differences" in out.stdout
+
+    results = tmp_path / "results" / "tiny"
+    md = (results / "results.md").read_text()
+    assert "CAAT (numerical) + DTM" in md and "Camera + state (no touch)" in md and "frozen" in md
+    collection = json.loads((results / "collections" / "LiftBottle-v0_3ep_seed0.json").read_text())
+    assert collection["episodes"] == 3 and collection["seconds"] > 0
+    assert "training samples/s" in md and "LiftBottle-v0_3ep_seed0" in md
+    assert (results / "results.csv").read_text().startswith("task,demos,method,seeds,episodes,success")
+    figures = tmp_path / "figures" / "tiny"
+    for name in ("success_by_task.png", "touch_use.png", "tactile_ablations.png"):
+        assert (figures / name).stat().st_size > 1000
+
+    # A finished cell is never recomputed.
+    mtimes = [f.stat().st_mtime_ns for f in files]
+    dry = run_cli("lerobot-caat-bench", f"--config={grid}", "--dry_run")
+    assert "2 of 2 cells done" in dry.stdout
+    run_cli("lerobot-caat-bench", f"--config={grid}")
+    assert [f.stat().st_mtime_ns for f in files] == mtimes
+
+    # An interrupted training run continues from its last checkpoint (lerobot-train --resume=true).
+    train = tmp_path / "work" / "train" / "tiny" / files[1].stem / "checkpoints"
+    shutil.rmtree(train / "000004")
+    (train / "last").unlink()
+    (train / "last").symlink_to("000002")
+    files[1].unlink()
+    run_cli("lerobot-caat-bench", f"--config={grid}", "--only", "caat_numerical")
+    resumed = json.loads(files[1].read_text())
+    assert (train / "000004" / "pretrained_model" / "model.safetensors").exists()
+    log = (tmp_path / "work" / "train" / "tiny" / f"{files[1].stem}.log").read_text()
+    assert "--resume=true" in log
+    assert resumed["ranked_checkpoints"] == ["2", "4"]

@@ -1,0 +1,116 @@
+"""Benchmark grid: intervals (exact values), grid validation errors, cell enumeration."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from lerobot_caat.bench.grid import METHODS, GridConfig
+from lerobot_caat.bench.stats import paired_difference, pearson, wilson_interval
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+def test_wilson_interval_matches_closed_form_values():
+    # Reference values: the roots of (p - k/n)^2 = z^2 p (1 - p) / n, z = 1.959964 (the Wilson score bounds).
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.236593, abs=1e-6) and hi == pytest.approx(0.763407, abs=1e-6)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.277533, abs=1e-6)
+    lo, hi = wilson_interval(10, 10)
+    assert lo == pytest.approx(0.722467, abs=1e-6) and hi == pytest.approx(1.0)
+    lo, hi = wilson_interval(132, 200)
+    assert lo == pytest.approx(0.591885, abs=1e-6) and hi == pytest.approx(0.722085, abs=1e-6)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="successes=11, n=10"):
+        wilson_interval(11, 10)
+
+
+def test_paired_difference_is_the_mean_difference_with_a_normal_interval():
+    a = [1, 1, 0, 1, 0, 1]
+    b = [0, 1, 0, 0, 0, 1]
+    mean, lo, hi = paired_difference(a, b)
+    d = [1, 0, 0, 1, 0, 0]
+    sd = math.sqrt(sum((x - 1 / 3) ** 2 for x in d) / 5)
+    assert mean == pytest.approx(1 / 3)
+    assert hi - mean == pytest.approx(1.959964 * sd / math.sqrt(6), abs=1e-6)
+    assert mean - lo == pytest.approx(hi - mean)
+    # identical outcomes: no difference, whatever the episodes' difficulty
+    assert paired_difference([1, 0, 1], [1, 0, 1]) == (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="pair up"):
+        paired_difference([1, 0], [1])
+
+
+def test_pearson():
+    assert pearson([1, 2, 3, 4], [2, 4, 6, 8]) == pytest.approx(1.0)
+    assert pearson([1, 2, 3, 4], [8, 6, 4, 2]) == pytest.approx(-1.0)
+    assert pearson([1, 1, 1], [1, 2, 3]) is None
+    assert pearson([1, 2], [1, 2]) is None
+
+
+def _grid(tmp_path, **changes) -> str:
+    raw = {
+        "name": "t",
+        "policy_config": str(ROOT / "configs/caat_act_bench_cpu.json"),
+        "tasks": ["LiftBottle-v0"],
+        "methods": ["camera_only", "caat_numerical_dtm"],
+        "demos": [10, 5],
+        "train_seeds": [1, 2],
+        "steps": 20,
+        "save_freq": 10,
+        "collect": {"num_episodes": 10, "seed": 0},
+    }
+    raw.update(changes)
+    path = tmp_path / "grid.json"
+    path.write_text(json.dumps(raw))
+    return str(path)
+
+
+def test_grid_cells_cover_tasks_methods_budgets_seeds(tmp_path):
+    grid = GridConfig.from_json(_grid(tmp_path))
+    cells = grid.cells()
+    assert len(cells) == 1 * 2 * 2 * 2
+    assert len({c.cell_id for c in cells}) == len(cells)
+    assert cells[0].demos == 10  # largest budget first
+    assert grid.checkpoint_steps() == [10, 20]
+    assert [c.uses_tactile for c in cells[:2]] == [False, True]
+    assert grid.signature_hash() == GridConfig.from_json(_grid(tmp_path)).signature_hash()
+    assert grid.signature_hash() != GridConfig.from_json(_grid(tmp_path, steps=30)).signature_hash()
+
+
+def test_every_paper_method_is_defined():
+    assert set(METHODS) == {
+        "camera_only",
+        "concat_dtm",
+        "gate_dtm",
+        "caat_numerical_dtm",
+        "caat_binary_dtm",
+        "caat_learnable_dtm",
+        "concat",
+        "gate",
+        "caat_numerical",
+    }
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"colour": 1}, r"unknown grid key\(s\) \['colour'\]"),
+        ({"tasks": ["Juggle-v0"]}, "unknown task 'Juggle-v0'"),
+        ({"methods": ["caat_magic"]}, "unknown method 'caat_magic'"),
+        ({"demos": [11]}, r"grid.demos=\[11\].*collect.num_episodes=10"),
+        ({"train_seeds": []}, "train_seeds"),
+        ({"save_freq": 7}, "save_freq=7 must divide grid.steps=20"),
+        ({"rank_checkpoints": 3}, r"rank_checkpoints=3: expected 1..2"),
+        ({"eval": {"seed_start": 5}}, "eval seeds overlap the demo collection's env seeds"),
+        ({"eval": {"ablations": ["blurred"]}}, "unknown ablation 'blurred'"),
+        ({"eval": {"n_episodes": 10, "ablation_episodes": 20}}, "ablation_episodes"),
+        ({"env": {"tactile_size": 8}}, r"grid.env: unknown caat_tactile option\(s\) \['tactile_size'\]"),
+        ({"policy_overrides": {"fusion": "concat"}}, r"policy_overrides sets \['fusion'\]"),
+    ],
+)
+def test_bad_grids_are_refused_naming_the_key(tmp_path, changes, message):
+    with pytest.raises(ValueError, match=message):
+        GridConfig.from_json(_grid(tmp_path, **changes))
