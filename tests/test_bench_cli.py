@@ -84,7 +84,7 @@ def _grid(tmp_path: Path) -> Path:
         "steps": 4,
         "batch_size": 4,
         "save_freq": 2,
-        "rank_checkpoints": 2,
+        "rank_checkpoints": 1,
         "num_workers": 0,
         "collect": {"num_episodes": 3, "seed": 0},
         "eval": {"n_episodes": 4, "batch_size": 2, "ablation_episodes": 2, "episode_length": 12},
@@ -108,7 +108,7 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
     assert sorted(cells.glob("*.json")) == sorted(files)
     camera, caat = (json.loads(f.read_text()) for f in files)
     for cell in (camera, caat):
-        assert cell["ranked_checkpoints"] == ["2", "4"]
+        assert cell["ranked_checkpoints"] == ["4"] and list(cell["checkpoints"]) == ["4"]
         assert set(cell["timings"]) == {"collect_s", "train_s", "eval_s"}
         assert cell["machine"]["cpu_count"] and cell["git_commit"]
         assert "--dataset.episodes=[0,1]" in cell["train_command"]
@@ -151,4 +151,13 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
     assert (train / "000004" / "pretrained_model" / "model.safetensors").exists()
     log = (tmp_path / "work" / "train" / "tiny" / f"{files[1].stem}.log").read_text()
     assert "--resume=true" in log
-    assert resumed["ranked_checkpoints"] == ["2", "4"]
+    assert resumed["ranked_checkpoints"] == ["4"] and resumed["train_resumed"] is True
+    assert caat["train_resumed"] is False
+
+    # The learning curve: the other checkpoints are evaluated on the same seeds and appended.
+    run_cli("lerobot-caat-bench", f"--config={grid}", "--curve")
+    curved = json.loads(files[0].read_text())
+    assert list(curved["checkpoints"]) == ["2", "4"] and curved["ranked_checkpoints"] == ["4"]
+    assert curved["checkpoints"]["4"] == camera["checkpoints"]["4"]
+    assert [e["seed"] for e in curved["checkpoints"]["2"]["episodes"]] == list(range(100_000, 100_004))
+    assert (figures / "learning_curve.png").stat().st_size > 1000

@@ -158,7 +158,7 @@ def performance_table(results: Path, cells: list[CellResult]) -> list[str]:
     ]
     by_method: dict[str, list[CellResult]] = defaultdict(list)
     for c in cells:
-        if c.data["timings"]["train_s"] > 0:  # a cell whose training ran in an earlier attempt has no time
+        if not c.data.get("train_resumed"):  # a resumed run's train_s covers only its last part
             by_method[c.data["cell"]["method"]].append(c)
     for method in _method_order(by_method):
         cs = by_method[method]

@@ -105,6 +105,8 @@ class GridRunner:
         self.results = Path(grid.results_dir) / grid.name
         self.work = Path(grid.work_dir)
         self.figures = Path(grid.figures_dir) / grid.name
+        # The code this process runs: taken at start, since the checkout may move on during a long grid.
+        self.commit = _git_commit()
 
     # ------------------------------------------------------------------ paths
     def cell_path(self, cell: Cell) -> Path:
@@ -153,7 +155,7 @@ class GridRunner:
                     "command": cmd,
                     "machine": machine_description(),
                     "date": datetime.now(UTC).isoformat(timespec="seconds"),
-                    "git_commit": _git_commit(),
+                    "git_commit": self.commit,
                 },
             )
         return seconds
@@ -183,26 +185,27 @@ class GridRunner:
             "--wandb.enable=false",
         ]
 
-    def train(self, cell: Cell, log: Path) -> float:
+    def train(self, cell: Cell, log: Path) -> tuple[float, bool]:
+        """Train (or finish training) the cell; wall seconds of this call and whether it resumed a run."""
         start = time.perf_counter()
         out = self.train_dir(cell)
         final = out / "checkpoints" / f"{self.grid.steps:06d}" / "pretrained_model"
         if final.exists():
-            return 0.0
+            return 0.0, True
         last = out / "checkpoints" / "last"
         if last.exists():  # interrupted: continue from the last checkpoint
             config = last / "pretrained_model" / "train_config.json"
             _run([_bin("lerobot-train"), f"--config_path={config}", "--resume=true"], log)
-        else:
-            if out.exists():  # started but never checkpointed: start over
-                shutil.rmtree(out)
-            _run(self.train_command(cell), log)
-        return time.perf_counter() - start
+            return time.perf_counter() - start, True
+        if out.exists():  # started but never checkpointed: start over
+            shutil.rmtree(out)
+        _run(self.train_command(cell), log)
+        return time.perf_counter() - start, False
 
     def evaluate(self, cell: Cell, progress: bool = True) -> dict:
         import lerobot.scripts.lerobot_eval as lerobot_eval
 
-        from lerobot_caat.bench.evaluate import ABLATION_NONE, evaluate, load_policy
+        from lerobot_caat.bench.evaluate import evaluate, load_policy
 
         # LeRobot's rollout draws a progress bar per batch unless it believes it runs under SLURM.
         lerobot_eval.inside_slurm = lambda: True
@@ -239,12 +242,43 @@ class GridRunner:
                 }
         finally:
             bar.close()
-        assert ABLATION_NONE not in ablation_results
         return {
             "ranked_checkpoints": [str(s) for s in ranked],
             "checkpoints": checkpoints,
             "ablations": ablation_results,
         }
+
+    def add_curve(self, cell: Cell, progress: bool = True) -> bool:
+        """Evaluate a finished cell's other checkpoints too (the learning curve); False if nothing to add.
+
+        Appends to the cell's ``checkpoints`` (same seeds); the ranked checkpoints and ablations stay as they
+        were, so the cell's ranked result does not change.
+        """
+        from lerobot_caat.bench.evaluate import evaluate, load_policy
+
+        path = self.cell_path(cell)
+        data = json.loads(path.read_text())
+        missing = [s for s in self.grid.checkpoint_steps() if str(s) not in data["checkpoints"]]
+        if not missing:
+            return False
+        e = self.grid.eval
+        env_cfg = self.grid.env_config(cell.task, evaluation=True)
+        with tqdm(
+            total=len(missing) * e.n_episodes, desc=f"curve {cell.cell_id}", unit="ep", disable=not progress
+        ) as bar:
+            for step in missing:
+                ckpt = self.train_dir(cell) / "checkpoints" / f"{step:06d}" / "pretrained_model"
+                episodes, secs = evaluate(
+                    load_policy(ckpt, env_cfg), env_cfg, e.seeds(), e.batch_size, progress=bar
+                )
+                data["checkpoints"][str(step)] = {
+                    "episodes": [asdict(x) for x in episodes],
+                    "seconds": secs,
+                    "added_by": self.commit,
+                }
+        data["checkpoints"] = dict(sorted(data["checkpoints"].items(), key=lambda kv: int(kv[0])))
+        _write_json_atomic(path, data)
+        return True
 
     # ------------------------------------------------------------------ one cell
     def run_cell(self, cell: Cell, progress: bool = True) -> Path:
@@ -255,7 +289,7 @@ class GridRunner:
         log = self.train_dir(cell).with_suffix(".log")
         started = datetime.now(UTC).isoformat(timespec="seconds")
         timings = {"collect_s": self.collect(cell.task, log)}
-        timings["train_s"] = self.train(cell, log)
+        timings["train_s"], resumed = self.train(cell, log)
         t0 = time.perf_counter()
         evaluation = self.evaluate(cell, progress=progress)
         timings["eval_s"] = time.perf_counter() - t0
@@ -269,11 +303,12 @@ class GridRunner:
             "signature": self.grid.signature_hash(),
             "config": self.grid.training_signature(),
             "train_command": self.train_command(cell),
-            "git_commit": _git_commit(),
+            "git_commit": self.commit,
             "machine": machine_description(),
             "started": started,
             "finished": datetime.now(UTC).isoformat(timespec="seconds"),
             "timings": timings,
+            "train_resumed": resumed,  # train_s then covers only the part trained in this attempt
             "train_log_tail": _train_metrics(log),
             **evaluation,
         }
@@ -312,6 +347,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--max_cells", type=int, default=None, help="stop after running this many cells")
     ap.add_argument("--dry_run", action="store_true", help="list the cells and which are done")
     ap.add_argument("--report", action="store_true", help="only regenerate tables and plots")
+    ap.add_argument(
+        "--curve",
+        action="store_true",
+        help="evaluate the other checkpoints of finished cells (learning curve), then report",
+    )
     args = ap.parse_args(argv)
 
     grid = GridConfig.from_json(args.config)
@@ -324,6 +364,13 @@ def main(argv: list[str] | None = None) -> None:
     cells = grid.cells()
     if args.only:
         cells = [c for c in cells if any(s in c.cell_id for s in args.only)]
+    if args.curve:
+        from lerobot_caat.bench.report import write_report
+
+        for cell in tqdm([c for c in cells if runner.cell_path(c).exists()], desc="curves", unit="cell"):
+            runner.add_curve(cell)
+        print(write_report(runner.results, runner.figures))
+        return
     todo = [c for c in cells if not runner.cell_path(c).exists()]
     if args.dry_run:
         for c in cells:
