@@ -159,7 +159,7 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
                         color=color[k[2]] if ok else "k",
                     )
             hi = max(max(e["metrics"]["required_grip_force"], 1e-3) for e in eps)
-            ax.plot([0, hi], [0, hi], "--", color="grey", lw=0.8)
+            ax.plot([0, hi], [0, hi], "--", color="grey", lw=0.8, label="peak = required")
             ax.set_title(f"{METHODS[k[2]][0]}", fontsize=9)
             ax.set_xlabel("required grip force (N)")
             ax.legend(fontsize=7)
@@ -170,16 +170,26 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
     # Tactile ablations.
     if ablation_rows:
         by_key = defaultdict(dict)
-        for key, ab, normal, ablated in ablation_rows:
+        trials = {}
+        for key, ab, normal, ablated, n in ablation_rows:
             by_key[key]["real touch"] = normal
             by_key[key][ab] = ablated
+            trials[key] = n
         keys = sorted(by_key, key=lambda k: (k[0], -k[1], list(METHODS).index(k[2])))
         conditions = ["real touch", "frozen", "shuffled"]
         fig, ax = plt.subplots(figsize=(2.2 * len(keys) + 2, 3.6))
         width = 0.8 / len(conditions)
         for j, cond in enumerate(conditions):
             xs = [i + j * width for i in range(len(keys))]
-            ax.bar(xs, [100 * by_key[k].get(cond, float("nan")) for k in keys], width, label=cond)
+            values = [by_key[k].get(cond, float("nan")) for k in keys]
+            bounds = [
+                wilson_interval(round(v * trials[k]), trials[k]) for v, k in zip(values, keys, strict=True)
+            ]
+            err = [
+                [100 * max(0.0, v - lo) for v, (lo, _) in zip(values, bounds, strict=True)],
+                [100 * max(0.0, hi - v) for v, (_, hi) in zip(values, bounds, strict=True)],
+            ]
+            ax.bar(xs, [100 * v for v in values], width, yerr=err, capsize=3, label=cond)
         ax.set_xticks(
             [i + width for i in range(len(keys))],
             [f"{METHODS[k[2]][0]}\n{k[0]} {k[1]}" for k in keys],

@@ -278,7 +278,8 @@ def write_report(results: Path, figures: Path | None = None) -> str:
                 f"| {task} | {demos} | {METHODS[method][0]} | {ab} | {_pct(normal)} | {_pct(ablated)} | "
                 f"{100 * drop:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | {n} |"
             )
-            ablation_plot.append((key, ab, normal, ablated))
+            # outcomes behind each bar: episodes x training seeds (for the plot's Wilson bars)
+            ablation_plot.append((key, ab, normal, ablated, n * len(groups[key])))
 
     lines += performance_table(results, cells)
 
