@@ -6,8 +6,8 @@ that it was not trained on, frame by frame:
 - contact detector: z against the ground-truth contact label (accuracy, recall in contact, false alarms);
 - Dynamic Tactile Masking: keep ratio off / in contact, and how much of the *contact patch* survives
   (tokens whose pixels differ from the reference by more than --patch-threshold levels on average);
-- readout: share of the action queries' attention on tactile tokens off / in contact (head- and
-  query-averaged, mean over decoder layers);
+- readout: share of the action queries' readout on tactile, camera and proprio tokens off / in contact
+  (head- and query-averaged, mean over decoder layers; for CAAT each group's softmax times its gamma);
 - action: the policy's first predicted grip command against the expert's, off / in contact (MAE), for the
   checkpoint and the camera-only checkpoint;
 - linear probes (ridge, fitted on training episodes, scored on the held-out ones): can the expert's grip
@@ -31,7 +31,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import lerobot_caat  # noqa: F401
 from lerobot_caat.bench.evaluate import load_policy
-from lerobot_caat.core.constants import GROUP_TACTILE
+from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE
 from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
 
 GRIP = 4  # action / state index of the grip command (state: 6)
@@ -97,12 +97,13 @@ def run_policy(ckpt: str, task: str, ds: LeRobotDataset, indices: list[int], pat
         out["patch_tokens"].append(changed.sum(1))
         out["patch_kept"].append((changed & keep).sum(1))
         layout = rec["layout"]
-        tac = layout.group_slice(GROUP_TACTILE)
         # CAAT's weights are each group's softmax times its gamma: normalise to a share of the readout.
-        mass = torch.stack(
-            [(w[:, :, tac].sum(-1) / w.sum(-1).clamp(min=1e-9)).mean(-1) for w in rec["weights"]]
-        ).mean(0)
-        out["tactile_mass"].append(mass.cpu())
+        for name, group in (("tactile", GROUP_TACTILE), ("camera", GROUP_CAMERA), ("proprio", GROUP_PROPRIO)):
+            cols = layout.group_slice(group)
+            share = torch.stack(
+                [(w[:, :, cols].sum(-1) / w.sum(-1).clamp(min=1e-9)).mean(-1) for w in rec["weights"]]
+            ).mean(0)
+            out[f"{name}_mass"].append(share.cpu())
         feats = policy.model.caat.encode(inputs.tactile)  # (B, S, N, E)
         k = keep.reshape(feats.shape[0], feats.shape[1], -1, 1).float()
         pooled = (feats * k).sum(2) / k.sum(2).clamp(min=1)
@@ -151,8 +152,9 @@ def summarise(name: str, r: dict) -> dict:
         pt, pk = r["patch_tokens"][c], r["patch_kept"][c]
         s["contact_patch_tokens_per_frame"] = float(pt.mean())
         s["contact_patch_kept_share"] = float(pk.sum() / max(1, pt.sum()))
-        s["tactile_attention_off_contact"] = float(r["tactile_mass"][~c].mean())
-        s["tactile_attention_in_contact"] = float(r["tactile_mass"][c].mean())
+        for name in ("tactile", "camera", "proprio"):
+            s[f"{name}_readout_share_off_contact"] = float(r[f"{name}_mass"][~c].mean())
+            s[f"{name}_readout_share_in_contact"] = float(r[f"{name}_mass"][c].mean())
     print(f"\n== {name}")
     for k, v in s.items():
         print(f"  {k}: {v:.3f}" if isinstance(v, float) else f"  {k}: {v}")

@@ -114,3 +114,11 @@ def test_every_paper_method_is_defined():
 def test_bad_grids_are_refused_naming_the_key(tmp_path, changes, message):
     with pytest.raises(ValueError, match=message):
         GridConfig.from_json(_grid(tmp_path, **changes))
+
+
+@pytest.mark.parametrize("grid", sorted(p.name for p in (ROOT / "benchmarks" / "grids").glob("*.json")))
+def test_committed_grids_are_valid_and_named_after_their_file(grid, monkeypatch):
+    monkeypatch.chdir(ROOT)  # grids name their preset relative to the repository root
+    cfg = GridConfig.from_json(ROOT / "benchmarks" / "grids" / grid)
+    assert cfg.name == grid.removesuffix(".json")
+    assert cfg.cells()
