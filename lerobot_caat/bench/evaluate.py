@@ -81,7 +81,7 @@ class EpisodeInfoRecorder(gym.Wrapper):
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self.seed, self.last_info, self.steps = seed, info, 0
+        self.last_info, self.steps = info, 0
         return obs, info
 
     def step(self, action):

@@ -239,6 +239,44 @@ def write_report(results: Path, figures: Path | None = None) -> str:
             }
         )
 
+    # Every cell on its own (one training seed), with the success of each ranked checkpoint.
+    lines += [
+        "",
+        "## Cells",
+        "",
+        "| cell | success % | 95% Wilson | per checkpoint % | train log (last step) |",
+        "|---|---:|---|---|---|",
+    ]
+    cell_rows = []
+    for c in sorted(cells, key=lambda c: c.data["cell_id"]):
+        k, n = c.successes()
+        lo, hi = wilson_interval(k, n)
+        per_ckpt = ", ".join(
+            f"{s}: {_pct(sum(e['success'] for e in c.data['checkpoints'][s]['episodes']) / len(c.data['checkpoints'][s]['episodes']))}"
+            for s in c.data["checkpoints"]
+        )
+        last_log = (c.data.get("train_log_tail") or [""])[-1]
+        keep = [
+            f
+            for f in last_log.split()
+            if f.split(":")[0] in ("l1_loss", "contact_accuracy", "tactile_keep_ratio")
+        ]
+        lines.append(
+            f"| {c.data['cell_id']} | {_pct(k / n)} | {_interval(lo, hi)} | {per_ckpt} | {' '.join(keep)} |"
+        )
+        cell_rows.append(
+            {
+                "cell_id": c.data["cell_id"],
+                **c.data["cell"],
+                "episodes": n,
+                "success": k / n,
+                "wilson_lo": lo,
+                "wilson_hi": hi,
+                "git_commit": c.data["git_commit"],
+                "signature": c.data["signature"],
+            }
+        )
+
     # Paired differences against every other method of the same task and budget.
     lines += [
         "",
@@ -285,10 +323,11 @@ def write_report(results: Path, figures: Path | None = None) -> str:
 
     md = "\n".join(lines) + "\n"
     (results / "results.md").write_text(md)
-    with (results / "results.csv").open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(csv_rows[0]))
-        writer.writeheader()
-        writer.writerows(csv_rows)
+    for name, rows in (("results.csv", csv_rows), ("results_cells.csv", cell_rows)):
+        with (results / name).open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
     if figures is not None:
         from lerobot_caat.bench.plots import write_plots
 
