@@ -160,7 +160,12 @@ def evaluate(
     progress: Any = None,
 ) -> tuple[list[EpisodeResult], float]:
     """Roll the policy out on ``seeds`` (in batches); per-episode results and the wall-clock seconds."""
-    from lerobot.scripts.lerobot_eval import rollout
+    import lerobot.scripts.lerobot_eval as lerobot_eval
+
+    # LeRobot's rollout draws a progress bar per batch unless it believes it runs under SLURM; the caller's
+    # `progress` bar counts episodes instead.
+    lerobot_eval.inside_slurm = lambda: True
+    rollout = lerobot_eval.rollout
 
     start = time.perf_counter()
     results: list[EpisodeResult] = []

@@ -203,12 +203,8 @@ class GridRunner:
         return time.perf_counter() - start, False
 
     def evaluate(self, cell: Cell, progress: bool = True) -> dict:
-        import lerobot.scripts.lerobot_eval as lerobot_eval
-
         from lerobot_caat.bench.evaluate import evaluate, load_policy
 
-        # LeRobot's rollout draws a progress bar per batch unless it believes it runs under SLURM.
-        lerobot_eval.inside_slurm = lambda: True
         g, e = self.grid, self.grid.eval
         env_cfg = g.env_config(cell.task, evaluation=True)
         ckpt_steps = g.checkpoint_steps()
