@@ -219,5 +219,7 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
         ax.set_ylabel("success %")
         ax.set_ylim(0, 100)
         ax.legend(fontsize=7)
+        seeds = sorted({c.data["cell"]["seed"] for c in curve})
+        ax.set_title(f"Success vs training step (training seeds {seeds}, same evaluation episodes)", fontsize=9)
         save(fig, "learning_curve.png")
     return written
