@@ -15,20 +15,15 @@ from collections import defaultdict
 from pathlib import Path
 
 from lerobot_caat.bench.grid import METHODS
+from lerobot_caat.bench.report import method_order, pooled_success
 from lerobot_caat.bench.stats import wilson_interval
 
 DTM_PAIRS = {"concat_dtm": "concat", "gate_dtm": "gate", "caat_numerical_dtm": "caat_numerical"}
 
 
 def _pool(cells) -> tuple[float, float, float]:
-    k = sum(c.successes()[0] for c in cells)
-    n = sum(c.successes()[1] for c in cells)
-    lo, hi = wilson_interval(k, n)
+    k, n, lo, hi = pooled_success(cells)
     return k / n, lo, hi
-
-
-def _order(methods) -> list[str]:
-    return [m for m in METHODS if m in methods]
 
 
 def _bars(ax, labels, values, los, his, colors=None):
@@ -72,7 +67,7 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
         demos = max(k[1] for k in groups if k[0] == task)
-        methods = _order({k[2] for k in groups if k[:2] == (task, demos)})
+        methods = method_order({k[2] for k in groups if k[:2] == (task, demos)})
         stats = [_pool(groups[(task, demos, m)]) for m in methods]
         _bars(
             ax,
@@ -90,7 +85,7 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
     if any(len(b) > 1 for b in budgets.values()):
         fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
         for ax, task in zip(axes[0], tasks, strict=True):
-            for m in _order({k[2] for k in groups if k[0] == task}):
+            for m in method_order({k[2] for k in groups if k[0] == task}):
                 pts = [(d, _pool(groups[(task, d, m)])) for d in budgets[task] if (task, d, m) in groups]
                 if len(pts) < 2:
                     continue
@@ -220,6 +215,8 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
         ax.set_ylim(0, 100)
         ax.legend(fontsize=7)
         seeds = sorted({c.data["cell"]["seed"] for c in curve})
-        ax.set_title(f"Success vs training step (training seeds {seeds}, same evaluation episodes)", fontsize=9)
+        ax.set_title(
+            f"Success vs training step (training seeds {seeds}, same evaluation episodes)", fontsize=9
+        )
         save(fig, "learning_curve.png")
     return written

@@ -15,7 +15,7 @@ import csv
 import json
 import statistics
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from lerobot_caat.bench.grid import METHODS
@@ -33,8 +33,6 @@ MM_METRICS = {"insertion_offset_error", "release_gap"}
 @dataclass
 class CellResult:
     data: dict
-    # seed -> mean success over ranked checkpoints
-    per_seed: dict[int, float] = field(default_factory=dict)
 
     @property
     def key(self) -> tuple[str, int, str]:
@@ -72,7 +70,14 @@ def _interval(lo: float, hi: float) -> str:
     return f"[{_pct(lo)}, {_pct(hi)}]"
 
 
-def _method_order(methods) -> list[str]:
+def pooled_success(cells: list[CellResult]) -> tuple[int, int, float, float]:
+    """Successes and episodes pooled over cells (seeds) and ranked checkpoints, with the Wilson bounds."""
+    k = sum(c.successes()[0] for c in cells)
+    n = sum(c.successes()[1] for c in cells)
+    return (k, n, *wilson_interval(k, n))
+
+
+def method_order(methods) -> list[str]:
     return [m for m in METHODS if m in methods]
 
 
@@ -160,7 +165,7 @@ def performance_table(results: Path, cells: list[CellResult]) -> list[str]:
     for c in cells:
         if not c.data.get("train_resumed"):  # a resumed run's train_s covers only its last part
             by_method[c.data["cell"]["method"]].append(c)
-    for method in _method_order(by_method):
+    for method in method_order(by_method):
         cs = by_method[method]
         sig = cs[0].data["config"]
         samples = [sig["steps"] * sig["batch_size"] / c.data["timings"]["train_s"] for c in cs]
@@ -210,13 +215,9 @@ def write_report(results: Path, figures: Path | None = None) -> str:
         "|---|---:|---|---:|---:|---|---|---|",
     ]
     csv_rows = []
-    for task, demos, method in sorted(
-        groups, key=lambda k: (k[0], -k[1], _method_order(METHODS).index(k[2]))
-    ):
+    for task, demos, method in sorted(groups, key=lambda k: (k[0], -k[1], method_order(METHODS).index(k[2]))):
         cs = groups[(task, demos, method)]
-        k = sum(c.successes()[0] for c in cs)
-        n = sum(c.successes()[1] for c in cs)
-        lo, hi = wilson_interval(k, n)
+        k, n, lo, hi = pooled_success(cs)
         per_seed = ", ".join(
             f"{c.data['cell']['seed']}: {_pct(c.successes()[0] / c.successes()[1])}"
             for c in sorted(cs, key=lambda c: c.data["cell"]["seed"])
@@ -289,7 +290,7 @@ def write_report(results: Path, figures: Path | None = None) -> str:
     for task, demos, method in groups:
         by_setting[(task, demos)].append(method)
     for (task, demos), methods in sorted(by_setting.items(), key=lambda kv: (kv[0][0], -kv[0][1])):
-        ordered = _method_order(methods)
+        ordered = method_order(methods)
         for i, a in enumerate(ordered):
             for b in ordered[:i]:
                 sa, sb = _pooled_scores(groups[(task, demos, a)]), _pooled_scores(groups[(task, demos, b)])
@@ -309,7 +310,7 @@ def write_report(results: Path, figures: Path | None = None) -> str:
         "|---|---:|---|---|---:|---:|---:|---|---:|",
     ]
     ablation_plot = []
-    for key in sorted(groups, key=lambda k: (k[0], -k[1], _method_order(METHODS).index(k[2]))):
+    for key in sorted(groups, key=lambda k: (k[0], -k[1], method_order(METHODS).index(k[2]))):
         for ab, normal, ablated, drop, lo, hi, n in _ablation_rows(groups[key]):
             task, demos, method = key
             lines.append(
