@@ -161,3 +161,22 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
     assert curved["checkpoints"]["4"] == camera["checkpoints"]["4"]
     assert [e["seed"] for e in curved["checkpoints"]["2"]["episodes"]] == list(range(100_000, 100_004))
     assert (figures / "learning_curve.png").stat().st_size > 1000
+
+    # A grid that changes one setting is paired against this one (`compare_to`): same cells, same seeds.
+    other = json.loads(grid.read_text())
+    other.update(name="tiny_zero", compare_to=["tiny"])
+    other["policy_overrides"] = {**other["policy_overrides"], "masked_tactile_tokens": "zero"}
+    other_grid = tmp_path / "grid_zero.json"
+    other_grid.write_text(json.dumps(other))
+    other_cells = tmp_path / "results" / "tiny_zero" / "cells"
+    other_cells.mkdir(parents=True)
+    flipped = json.loads(files[1].read_text())
+    episodes = flipped["checkpoints"]["4"]["episodes"]
+    for e in episodes:
+        e["success"] = not e["success"]
+    (other_cells / files[1].name).write_text(json.dumps(flipped))
+    report = run_cli("lerobot-caat-bench", f"--config={other_grid}", "--report").stdout
+    assert "Paired differences against grid `tiny`" in report
+    row = next(line for line in report.splitlines() if line.startswith("| LiftBottle-v0 | 2 | CAAT"))
+    base = sum(not e["success"] for e in episodes) / len(episodes)  # the original cell's success
+    assert f"| {100 * (1 - 2 * base):+.1f} |" in row and row.endswith("| 4 |")

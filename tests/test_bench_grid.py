@@ -109,6 +109,7 @@ def test_every_paper_method_is_defined():
         ({"eval": {"n_episodes": 10, "ablation_episodes": 20}}, "ablation_episodes"),
         ({"env": {"tactile_size": 8}}, r"grid.env: unknown caat_tactile option\(s\) \['tactile_size'\]"),
         ({"policy_overrides": {"fusion": "concat"}}, r"policy_overrides sets \['fusion'\]"),
+        ({"compare_to": ["t"]}, r"compare_to names this grid itself \('t'\)"),
     ],
 )
 def test_bad_grids_are_refused_naming_the_key(tmp_path, changes, message):

@@ -143,8 +143,9 @@ def test_training_step_updates_caat_parameters(fusion, scaling):
         assert caat.gate.gate_logit.grad is not None and caat.gate.gate_logit.grad.abs() > 0
 
 
-def test_caat_readout_uses_contact_gammas_and_fully_masked_tactile_reads_zero():
-    policy = make_policy(fusion="caat", use_ground_truth_contact=True)
+@pytest.mark.parametrize("form", ["zero", "drop"])
+def test_caat_readout_uses_contact_gammas_and_masked_tokens_follow_the_form(form):
+    policy = make_policy(fusion="caat", use_ground_truth_contact=True, masked_tactile_tokens=form)
     policy.train()
     batch = make_batch(references=True)
     batch["observation.contact"] = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
@@ -158,7 +159,12 @@ def test_caat_readout_uses_contact_gammas_and_fully_masked_tactile_reads_zero():
     w = rec["weights"][0]  # (B, Lq, Lk)
     torch.testing.assert_close(w[:, :, cam].sum(-1)[:, 0], torch.tensor([0.7, 0.3, 0.7, 0.3]))
     torch.testing.assert_close(w[[0, 1, 3], :, tac].sum(-1)[:, 0], torch.tensor([0.3, 0.7, 0.7]))
-    assert not rec["keep"][2].any() and torch.count_nonzero(w[2, :, tac]) == 0
+    assert not rec["keep"][2].any()
+    if form == "drop":  # masked tokens are no keys: a fully masked sample reads nothing from touch
+        assert torch.count_nonzero(w[2, :, tac]) == 0
+    else:  # paper: zeroed tokens stay keys, so gamma_tau(0) = 0.3 still weighs the tactile readout
+        torch.testing.assert_close(w[2, :, tac].sum(-1), torch.full_like(w[2, :, 0], 0.3))
+        assert (w[2, :, tac] > 0).all()
     assert len(rec["weights"]) == TINY["n_decoder_layers"]
     assert not policy.record_attention
 
@@ -379,6 +385,7 @@ def test_tactile_sensors_with_different_channel_counts():
         ("fusion", "sum", "`fusion` must be one of"),
         ("scaling", "soft", "`scaling` must be one of"),
         ("reference_mode", "last", "`reference_mode` must be one of"),
+        ("masked_tactile_tokens", "remove", "`masked_tactile_tokens` must be one of"),
         ("mask_threshold", 1.5, "mask_threshold"),
         ("tactile_image_size", (30, 30), "divisible"),
     ],

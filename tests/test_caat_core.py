@@ -60,6 +60,24 @@ def test_mask_identical_frame_masks_everything_and_tokens_are_zeroed():
     assert torch.equal(out.tokens[~out.keep], torch.zeros_like(out.tokens[~out.keep]))
 
 
+@pytest.mark.parametrize("form", ["zero", "drop"])
+def test_masked_token_form_decides_which_tokens_are_attention_keys(form):
+    from lerobot_caat.core.tactile_tokenizer import CAATModule
+
+    module = CAATModule(_core_config(masked_tactile_tokens=form), dim_model=16)
+    frames = torch.rand(2, 2, 3, 16, 16) * 2 - 1
+    changed = frames.clone()
+    changed[:, 0, :, :4, :4] = 1.0
+    out = module.tokenize(changed, frames)
+    assert 0 < out.keep.float().mean() < 1
+    if form == "zero":  # paper: x~ = M * x, every token stays a key
+        assert out.ignored_keys is None
+    else:
+        assert torch.equal(out.ignored_keys, ~out.keep)
+    unmasked = CAATModule(_core_config(masked_tactile_tokens=form, tactile_masking=False), dim_model=16)
+    assert unmasked.tokenize(changed, frames).ignored_keys is None  # nothing masked, nothing ignored
+
+
 # ---------------------------------------------------------------------------------------------
 # Contact-aware scaling and gate
 # ---------------------------------------------------------------------------------------------
@@ -251,6 +269,7 @@ def _core_config(**overrides):
         "fusion": "caat",
         "tactile_masking": True,
         "mask_threshold": 0.8,
+        "masked_tactile_tokens": "zero",
         "contact_threshold": 0.5,
         "use_ground_truth_contact": False,
     }

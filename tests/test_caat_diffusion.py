@@ -20,7 +20,7 @@ import torch  # noqa: E402
 from caat_test_utils import run_cli, synthetic_tactile_frame, write_tactile_dataset  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401  (registers caat_diffusion before any config is parsed)
-from lerobot_caat.core.constants import TACTILE_PREPARED_KEY  # noqa: E402
+from lerobot_caat.core.constants import GROUP_TACTILE, TACTILE_PREPARED_KEY  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import (  # noqa: E402
     CAATDiffusionPolicy,
@@ -393,7 +393,8 @@ def test_observation_tokens_encoded_once_per_chunk_and_cache_is_exact(fusion):
 @pytest.mark.parametrize("contact", [True, False])
 def test_dropping_masked_tactile_tokens_is_exact(fusion, contact):
     torch.manual_seed(0)
-    policy = CAATDiffusionPolicy(tiny_config(fusion=fusion, num_train_timesteps=4)).eval()
+    config = tiny_config(fusion=fusion, num_train_timesteps=4, masked_tactile_tokens="drop")
+    policy = CAATDiffusionPolicy(config).eval()
     batch = {k: v for k, v in model_batch(3).items() if not k.startswith("action")}
     for key in TACTILE:
         batch[f"{key}.reference"] = batch[key].clone()
@@ -415,6 +416,23 @@ def test_dropping_masked_tactile_tokens_is_exact(fusion, contact):
     assert (0 < keep.float().mean() < 1) if contact else not keep.any()
     assert widths[0] < widths[1]  # fewer keys with the masked tokens removed (none at all without contact)
     torch.testing.assert_close(outputs[0], outputs[1], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("fusion", ["caat", "concat", "gate"])
+def test_zeroed_tactile_tokens_stay_keys(fusion):
+    """Paper form: masked tokens are zeros at their positions and keep their key slots and weights."""
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config(fusion=fusion, num_train_timesteps=4)).eval()
+    assert policy.config.masked_tactile_tokens == "zero"
+    batch = {k: v for k, v in model_batch(3).items() if not k.startswith("action")}
+    for key in TACTILE:
+        batch[f"{key}.reference"] = batch[key].clone()  # nothing changed: every tactile token masked
+    with policy.capture_attention() as record:
+        policy.predict_action_chunk(batch, noise=torch.randn(3, 10, ACTION_DIM))
+    assert not record["keep"].any()
+    tactile = record["layout"].group_slice(GROUP_TACTILE)
+    assert tactile.stop - tactile.start == record["keep"].numel() // 3  # every tactile token is still a key
+    assert (record["weights"][0][..., tactile] > 0).all()  # (B, Lq, Lk) readout weights
 
 
 def test_denoiser_layer_streams_equal_a_pre_norm_block_on_its_multihead_attention():

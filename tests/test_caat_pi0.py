@@ -259,8 +259,9 @@ def test_joint_training_path_equals_kv_cached_path(tokenizer, fusion, scaling):
     assert (joint - stock_joint).abs().max() > 1e-3  # the readout really changed
 
 
-def test_masked_tactile_tokens_are_never_keys(tokenizer):
-    policy = CAATPI0Policy(tiny_caat_config(tokenizer)).eval()
+@pytest.mark.parametrize("form", ["zero", "drop"])
+def test_masked_tactile_tokens_are_keys_only_in_the_zero_form(tokenizer, form):
+    policy = CAATPI0Policy(tiny_caat_config(tokenizer, masked_tactile_tokens=form)).eval()
     with torch.no_grad():
         policy.model.caat.readout_blend.weight.fill_(1.0)
     batch = prepared(policy.config)
@@ -278,7 +279,8 @@ def test_masked_tactile_tokens_are_never_keys(tokenizer):
         assert 0 < keep.float().mean() < 1
         for weights in record["weights"]:  # (B, Lq, Lk) per expert layer
             tactile_weights = weights[..., tactile]
-            assert (tactile_weights.permute(1, 0, 2)[:, ~keep] == 0).all()
+            masked_weights = tactile_weights.permute(1, 0, 2)[:, ~keep]
+            assert (masked_weights == 0).all() if form == "drop" else (masked_weights > 0).all()
             assert (tactile_weights.permute(1, 0, 2)[:, keep] > 0).any()
             # Per-group readouts: gamma_v + gamma_tau + language/state (+ actions for action queries).
             gammas = record["gammas"][:, :2].sum(1)

@@ -92,6 +92,9 @@ class GridConfig:
     results_dir: str = "benchmarks/results"
     work_dir: str = "outputs/bench"  # datasets and training runs (not committed)
     figures_dir: str = "docs/results"  # plots go to figures_dir/<name>/ (needs the viz extra)
+    # Names of other grids under results_dir whose cells the report pairs against this grid's (same task,
+    # budget and method, shared evaluation seeds): e.g. one setting changed through policy_overrides.
+    compare_to: list[str] = field(default_factory=list)
 
     @classmethod
     def from_json(cls, path: str | Path) -> GridConfig:
@@ -120,6 +123,8 @@ class GridConfig:
                 f"grid.demos={self.demos}: every budget must be in [1, collect.num_episodes="
                 f"{self.collect.num_episodes}] (smaller budgets are subsets of one collection)."
             )
+        if self.name in self.compare_to:
+            raise ValueError(f"grid.compare_to names this grid itself ({self.name!r}).")
         if not self.train_seeds:
             raise ValueError("grid.train_seeds: expected at least one seed.")
         for ab in self.eval.ablations:

@@ -186,8 +186,38 @@ def performance_table(results: Path, cells: list[CellResult]) -> list[str]:
     return lines
 
 
-def write_report(results: Path, figures: Path | None = None) -> str:
-    """Write ``results.md`` and ``results.csv`` (and plots) for one grid; returns the Markdown."""
+def comparison_table(groups: dict, baseline: Path) -> list[str]:
+    """Paired differences of this grid's methods minus the same (task, budget, method) of another grid."""
+    other = _group(load_cells(baseline))
+    lines = [
+        "",
+        f"## Paired differences against grid `{baseline.name}` (same task, budget, method and episodes)",
+        "",
+        f"| task | demos | method | this grid % | `{baseline.name}` % | difference (points) | 95% interval | "
+        "episodes |",
+        "|---|---:|---|---:|---:|---:|---|---:|",
+    ]
+    shared = sorted(set(groups) & set(other), key=lambda k: (k[0], -k[1], method_order(METHODS).index(k[2])))
+    if not shared:
+        return [*lines, f"| no finished cell of `{baseline.name}` matches this grid's cells | | | | | | | |"]
+    for key in shared:
+        sa, sb = _pooled_scores(groups[key]), _pooled_scores(other[key])
+        seeds = sorted(set(sa) & set(sb))
+        mean, lo, hi = paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds])
+        task, demos, method = key
+        lines.append(
+            f"| {task} | {demos} | {METHODS[method][0]} | {_pct(statistics.mean(sa[s] for s in seeds))} | "
+            f"{_pct(statistics.mean(sb[s] for s in seeds))} | {100 * mean:+.1f} | "
+            f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(seeds)} |"
+        )
+    return lines
+
+
+def write_report(results: Path, figures: Path | None = None, compare_to: list[Path] = ()) -> str:
+    """Write ``results.md`` and ``results.csv`` (and plots) for one grid; returns the Markdown.
+
+    ``compare_to``: results folders of other grids to pair against (:func:`comparison_table`).
+    """
     results = Path(results)
     cells = load_cells(results)
     if not cells:
@@ -320,6 +350,8 @@ def write_report(results: Path, figures: Path | None = None) -> str:
             # outcomes behind each bar: episodes x training seeds (for the plot's Wilson bars)
             ablation_plot.append((key, ab, normal, ablated, n * len(groups[key])))
 
+    for baseline in compare_to:
+        lines += comparison_table(groups, Path(baseline))
     lines += performance_table(results, cells)
 
     md = "\n".join(lines) + "\n"

@@ -108,6 +108,13 @@ class GridRunner:
         # The code this process runs: taken at start, since the checkout may move on during a long grid.
         self.commit = _git_commit()
 
+    def report(self) -> str:
+        """Regenerate the grid's tables and plots (paired against the grids it names in ``compare_to``)."""
+        from lerobot_caat.bench.report import write_report
+
+        others = [Path(self.grid.results_dir) / name for name in self.grid.compare_to]
+        return write_report(self.results, self.figures, compare_to=others)
+
     # ------------------------------------------------------------------ paths
     def cell_path(self, cell: Cell) -> Path:
         return self.results / "cells" / f"{cell.cell_id}.json"
@@ -353,19 +360,15 @@ def main(argv: list[str] | None = None) -> None:
     grid = GridConfig.from_json(args.config)
     runner = GridRunner(grid)
     if args.report:
-        from lerobot_caat.bench.report import write_report
-
-        print(write_report(runner.results, runner.figures))
+        print(runner.report())
         return
     cells = grid.cells()
     if args.only:
         cells = [c for c in cells if any(s in c.cell_id for s in args.only)]
     if args.curve:
-        from lerobot_caat.bench.report import write_report
-
         for cell in tqdm([c for c in cells if runner.cell_path(c).exists()], desc="curves", unit="cell"):
             runner.add_curve(cell)
-        print(write_report(runner.results, runner.figures))
+        print(runner.report())
         return
     todo = [c for c in cells if not runner.cell_path(c).exists()]
     if args.dry_run:
@@ -397,9 +400,7 @@ def main(argv: list[str] | None = None) -> None:
         jobs = [executor.submit(_run_cell_job, str(Path(args.config).resolve()), c) for c in todo]
         for job in tqdm(jobs, desc=f"grid {grid.name}", unit="cell"):
             job.result()
-    from lerobot_caat.bench.report import write_report
-
-    print(write_report(runner.results, runner.figures))
+    print(runner.report())
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_caat.core.constants import (
     FUSION_MODES,
+    MASKED_TOKEN_FORMS,
     REFERENCE_MODES,
     SCALING_MODES,
     TACTILE_ENCODERS,
@@ -71,10 +72,14 @@ class CAATConfig:
     reference_images: list[str] | None = None
 
     # --- Dynamic Tactile Masking ---
-    # Zero (and drop as attention keys) tactile tokens whose cosine similarity to the reference is >= rho.
+    # Mask tactile tokens whose cosine similarity to the reference is >= rho (see `masked_tactile_tokens`).
     tactile_masking: bool = True
     # rho: similarity at or above which a tactile token counts as unchanged background.
     mask_threshold: float = 0.8
+    # What a masked token becomes. "zero" (paper: x~ = M * x): zeroed, it stays in the sequence with its
+    # position, as a key of self-attention and of the tactile readout. "drop": zeroed and ignored as an
+    # attention key, so before contact the tactile readout is exactly zero.
+    masked_tactile_tokens: str = "zero"
 
     # --- Contact detector ---
     # Per-frame contact label key (per sensor or per frame); never a model input, never normalised.
@@ -109,6 +114,7 @@ class CAATConfig:
         _check_choice("reference_mode", self.reference_mode, REFERENCE_MODES)
         _check_choice("tactile_encoder", self.tactile_encoder, TACTILE_ENCODERS)
         _check_choice("tactile_normalization", self.tactile_normalization, TACTILE_NORMALIZATIONS)
+        _check_choice("masked_tactile_tokens", self.masked_tactile_tokens, MASKED_TOKEN_FORMS)
         if not 0.0 <= self.contact_threshold <= 1.0:
             raise ValueError(f"`contact_threshold` must be in [0, 1], got {self.contact_threshold}.")
         if not -1.0 <= self.mask_threshold <= 1.0:

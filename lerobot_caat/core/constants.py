@@ -5,6 +5,7 @@ SCALING_MODES = ("numerical", "binary", "learnable")
 REFERENCE_MODES = ("first_frame", "key", "image")
 TACTILE_ENCODERS = ("patch", "timm")
 TACTILE_NORMALIZATIONS = ("symmetric", "none")
+MASKED_TOKEN_FORMS = ("zero", "drop")
 
 # Suffix of the batch key under which the processed no-contact reference of a tactile key travels.
 REFERENCE_SUFFIX = ".reference"

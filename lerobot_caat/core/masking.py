@@ -1,4 +1,4 @@
-"""Dynamic Tactile Masking (paper Sec. 3.2): drop tactile tokens that look like the no-contact reference."""
+"""Dynamic Tactile Masking (paper Sec. 3.2): zero tactile tokens that look like the no-contact reference."""
 
 from __future__ import annotations
 

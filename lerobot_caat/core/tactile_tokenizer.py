@@ -46,6 +46,9 @@ class TactileTokens:
     pos: Tensor
     # (B, S*N) True for tokens kept by Dynamic Tactile Masking (all True when masking is off).
     keep: Tensor
+    # (B, S*N) True for tokens every attention must ignore as keys (masked tokens with
+    # `masked_tactile_tokens="drop"`); None when every tactile token is a key (masked ones are zeros).
+    ignored_keys: Tensor | None
     # (B, S, N) cosine similarity to the reference tokens.
     similarity: Tensor
     # (B, S) contact logits from the detector.
@@ -140,6 +143,7 @@ class CAATModule(nn.Module):
             )
             keep = torch.ones_like(similarity, dtype=torch.bool)
         keep = keep.flatten(1)
+        drop_masked = self.config.tactile_masking and self.config.masked_tactile_tokens == "drop"
         tokens = self.proj(feats.flatten(1, 2)) * keep.unsqueeze(-1).to(feats.dtype)
         contact_logits = self.contact_detector(tactile, reference)
         contact = (torch.sigmoid(contact_logits) > self.config.contact_threshold).any(dim=1)
@@ -149,6 +153,7 @@ class CAATModule(nn.Module):
             tokens=tokens,
             pos=self.positions(),
             keep=keep,
+            ignored_keys=~keep if drop_masked else None,
             similarity=similarity,
             contact_logits=contact_logits,
             contact=contact,

@@ -197,9 +197,9 @@ class CAATACT(ACT):
             ]
         )
         key_padding_mask = None
-        if self.config.tactile_masking:
+        if tokens.ignored_keys is not None:
             visible = torch.zeros(batch_size, n_proprio + n_cam, dtype=torch.bool, device=encoder_in.device)
-            key_padding_mask = torch.cat([visible, ~tokens.keep], dim=1)
+            key_padding_mask = torch.cat([visible, tokens.ignored_keys], dim=1)
 
         encoder_out = self.encoder(encoder_in, pos_embed=pos_embed, key_padding_mask=key_padding_mask)
         readout = Readout(self.config.fusion, layout, key_padding_mask)

@@ -442,8 +442,8 @@ class CAATDiffusionModel(DiffusionModel):
             if config.fusion == "gate":
                 alpha, one_minus_alpha = self.caat.gate()
                 cameras, tactile = cameras * alpha, tactile * one_minus_alpha
-            if config.tactile_masking:
-                keep = tokens.keep.reshape(batch_size, -1)
+            if tokens.ignored_keys is not None:
+                keep = ~tokens.ignored_keys.reshape(batch_size, -1)
                 if config.drop_masked_tactile_tokens:
                     tactile, keep = compact_kept_tokens(tactile, keep)
                 visible = torch.zeros(

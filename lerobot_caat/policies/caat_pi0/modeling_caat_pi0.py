@@ -6,8 +6,8 @@ matching, Euler integration, RTC, queues, key fixing of pi0 checkpoints) is LeRo
 - :class:`CAATPI0Pytorch` (``PI0Pytorch`` subclass):
   * the prefix is pi0's ``[cameras, language]`` followed by a block of masked tactile tokens (projected to
     the VLM width). Camera and language tokens do not attend to the tactile block and keep their positions,
-    so their hidden states equal stock pi0's; masked tactile tokens are padding (excluded as keys, also in
-    the KV cache); all tactile tokens share one RoPE position (their order is their own 2-D + sensor
+    so their hidden states equal stock pi0's; masked tactile tokens are zeros at their positions
+    (``masked_tactile_tokens="zero"``) or padding (``"drop"``: excluded as keys, also in the KV cache); all tactile tokens share one RoPE position (their order is their own 2-D + sensor
     embedding) and the suffix keeps stock pi0's positions;
   * the action expert's queries (state and action tokens) read the keys with :func:`expert_readout_weights`
     (groups camera / tactile / language+state / actions), in the joint training path
@@ -338,9 +338,11 @@ class CAATPI0Pytorch(PI0Pytorch):
         tactile = (tokens.tokens + tokens.pos).to(embs.dtype)
         block = torch.zeros(bsize, n_tactile, dtype=att_masks.dtype, device=att_masks.device)
         block[:, 0] = True
+        ignored = tokens.ignored_keys
+        key_is_valid = tokens.keep.new_ones(tokens.keep.shape) if ignored is None else ~ignored
         return CAATPrefix(
             embs=torch.cat([embs, tactile], dim=1),
-            pad_masks=torch.cat([pad_masks, tokens.keep], dim=1),
+            pad_masks=torch.cat([pad_masks, key_is_valid], dim=1),
             att_masks=torch.cat([att_masks, block], dim=1),
             position_ids=torch.cat([positions, offsets[:, None].expand(bsize, n_tactile)], dim=1),
             offsets=offsets,
