@@ -295,6 +295,43 @@ def test_training_reference_is_first_frame_of_the_same_episode(tactile_dataset):
             torch.testing.assert_close(inputs.reference[row, s], expected, atol=0, rtol=0)
 
 
+def _first_frame_batch(ds, idx: list[int]) -> dict:
+    items = [ds[i] for i in idx]
+    batch = {k: torch.stack([it[k] for it in items]) for k in [*TACTILE_KEYS, "episode_index", "index"]}
+    for key in TACTILE_KEYS:
+        batch[key] = prepare_tactile(batch[key], (16, 16), "symmetric")
+    batch[TACTILE_PREPARED_KEY] = torch.tensor(True)
+    return batch
+
+
+def test_augmented_tactile_frames_are_refused_naming_the_augmentation(tactile_dataset):
+    """LeRobot's image augmentation transforms tactile keys but never the reference: refused."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.transforms import ImageTransformConfig, ImageTransforms, ImageTransformsConfig
+
+    repo_id, root = tactile_dataset
+    brighter = ImageTransformConfig(type="ColorJitter", kwargs={"brightness": (1.5, 1.5)})
+    transforms = ImageTransforms(
+        ImageTransformsConfig(enable=True, max_num_transforms=1, tfs={"b": brighter})
+    )
+    plain, augmented = (
+        LeRobotDataset(repo_id, root=root),
+        LeRobotDataset(repo_id, root=root, image_transforms=transforms),
+    )
+    starts = [int(i) for i in plain.meta.episodes["dataset_from_index"]]
+    idx = [starts[1] + 2, starts[0], starts[1]]  # two samples at their episode's first frame
+    policy = make_policy()
+    policy.config._runtime_dataset_meta = plain.meta
+    inputs = policy.gather_tactile(_first_frame_batch(plain, idx))  # untransformed: accepted
+    assert policy._first_frames_checked == 2 and inputs.reference.shape == inputs.tactile.shape
+    with pytest.raises(ValueError, match=r"tactile keys .*image_transforms.enable=false"):
+        policy.gather_tactile(_first_frame_batch(augmented, idx))
+    no_first = _first_frame_batch(
+        augmented, [starts[0] + 1]
+    )  # no first frame in the batch: nothing to compare
+    policy.gather_tactile(no_first)
+
+
 def test_training_first_frame_without_dataset_meta_is_a_clear_error():
     policy = make_policy()
     batch = make_batch()

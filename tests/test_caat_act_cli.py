@@ -127,3 +127,23 @@ def test_torchrun_two_process_ddp(tactile_dataset, tmp_path):
     log = proc.stdout + proc.stderr
     assert "Effective batch size: 2 x 2 = 4" in log, log[-3000:]
     assert (tmp_path / "ddp" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()
+
+
+def test_lerobot_train_refuses_augmented_tactile_frames(tactile_dataset, tmp_path):
+    """`--dataset.image_transforms.enable=true` augments tactile keys but not the reference: a clear error.
+
+    One episode of 10 frames at batch size 10: the first batch holds the episode's first frame.
+    """
+    with pytest.raises(AssertionError, match=r"image_transforms.enable=false"):
+        train(
+            tactile_dataset,
+            tmp_path / "out",
+            "--dataset.episodes=[0]",
+            "--batch_size=10",
+            "--dataset.image_transforms.enable=true",
+            steps=1,
+        )
+    # The same run without augmentation trains.
+    assert train(
+        tactile_dataset, tmp_path / "plain", "--dataset.episodes=[0]", "--batch_size=10", steps=1
+    ).exists()

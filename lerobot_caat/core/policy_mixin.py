@@ -26,6 +26,8 @@ logger = logging.getLogger(__name__)
 
 # Every CAAT module hangs under an attribute named `caat` (e.g. `model.caat.encoder`).
 CAAT_MODULE_NAME = "caat"
+# Training samples at an episode's first frame compared with their reference before the check stops.
+_FIRST_FRAMES_TO_CHECK = 16
 
 
 @dataclass
@@ -50,6 +52,7 @@ class CAATPolicyMixin:
         self._reference_cache: EpisodeReferenceCache | None = None
         self.record_attention = False
         self.last_attention: dict | None = None
+        self._first_frames_checked = 0
 
     def reset_tactile_reference(self) -> None:
         """Forget the episode's reference: the next observation becomes T_ref (first_frame mode)."""
@@ -116,10 +119,49 @@ class CAATPolicyMixin:
             )
         elif "episode_index" in batch:
             reference = self._dataset_reference(batch["episode_index"], tactile)
+            if "index" in batch and self._first_frames_checked < _FIRST_FRAMES_TO_CHECK:
+                first = batch["index"].reshape(-1).cpu() == self._reference_cache.first_index(
+                    batch["episode_index"]
+                )
+                self._check_first_frames_are_untransformed(first, tactile, reference)
         else:
             reference, from_episode = self._episode_reference.get(tactile), True
         labels = batch.get(config.contact_label_key)
         return TactileInputs(tactile, reference, labels, from_episode)
+
+    def _check_first_frames_are_untransformed(
+        self, first: Tensor, tactile: Tensor, reference: Tensor
+    ) -> None:
+        """A training sample taken at its episode's first frame must equal its reference (that very frame).
+
+        The reference is read from the dataset without transforms; LeRobot's image augmentation
+        (``--dataset.image_transforms.enable=true``) transforms every camera key, tactile ones included, with
+        parameters drawn per key and frame. The reference would then differ from the frames it is compared
+        with, which breaks masking and the contact detector: refuse it. Checked until a few first frames
+        have passed (each check reads the batch's ``index`` on the host).
+
+        Args:
+            first: (B,) bool, True for samples at their episode's first frame.
+        """
+        if not bool(first.any()):
+            return
+        current, ref = (x if x.ndim == 5 else x[:, -1] for x in (tactile, reference))  # current step
+        first = first.to(current.device)
+        worst = (current[first] - ref[first]).abs().amax(dim=(0, 2, 3, 4))  # (S,)
+        bad = {
+            k: round(d, 4)
+            for k, d in zip(self.config.tactile_sensor_keys, worst.tolist(), strict=True)
+            if d > 1e-4
+        }
+        if bad:
+            raise ValueError(
+                f"tactile keys {sorted(bad)}: frames at their episode's first frame differ from the no-contact "
+                f"reference read from that same frame (max |difference| {bad}). The training dataset "
+                "transforms tactile images (`--dataset.image_transforms.enable=true` augments every camera "
+                "key, tactile sensors included) but not the reference, which breaks Dynamic Tactile Masking "
+                "and the contact detector. Train with `--dataset.image_transforms.enable=false`."
+            )
+        self._first_frames_checked += int(first.sum())
 
     def _dataset_reference(self, episode_index: Tensor, tactile: Tensor) -> Tensor:
         if self._reference_cache is None:

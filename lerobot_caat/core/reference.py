@@ -50,6 +50,7 @@ class EpisodeReferenceCache:
         self.prepare = prepare
         self._frames: dict[int, Tensor] = {}
         self._dataset = None
+        self._starts: Tensor | None = None
 
     def _first_frame(self, episode: int) -> Tensor:
         if self._dataset is None:
@@ -68,6 +69,12 @@ class EpisodeReferenceCache:
                 raise KeyError(f"tactile key {key!r} missing from the dataset; it has {sorted(item)}.")
             frames.append((item[key] * 255.0).round().clamp(0, 255).to(torch.uint8))
         return torch.stack(frames)
+
+    def first_index(self, episode_index: Tensor) -> Tensor:
+        """(B,) episode indices -> (B,) dataset index of each episode's first frame (on the CPU)."""
+        if self._starts is None:
+            self._starts = torch.tensor([int(i) for i in self.meta.episodes["dataset_from_index"]])
+        return self._starts[episode_index.reshape(-1).cpu().long()]
 
     def __call__(self, episode_index: Tensor, device: torch.device) -> Tensor:
         """(B,) episode indices -> (B, S, C, H, W) processed references."""
