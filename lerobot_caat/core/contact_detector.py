@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
@@ -66,11 +67,29 @@ def save_contact_detector(detector: ContactDetector, path: str | Path) -> None:
     save_file({k: v.detach().cpu().contiguous() for k, v in detector.state_dict().items()}, str(path))
 
 
-def load_contact_detector(detector: ContactDetector, path: str | Path) -> None:
-    """Load detector weights saved by :func:`save_contact_detector` (strict: shapes must match)."""
+def detector_settings_path(path: str | Path) -> Path:
+    """The JSON that ``lerobot-caat-pretrain-detector`` writes beside the weights (same name, ``.json``)."""
+    return Path(path).with_suffix(".json")
+
+
+def load_contact_detector(detector: ContactDetector, path: str | Path, expected: dict | None = None) -> None:
+    """Load detector weights saved by :func:`save_contact_detector` (strict: shapes must match).
+
+    ``expected``: the policy's tactile transform (``tactile_image_size``, ``tactile_normalization``,
+    ``tactile_channels``), checked against the settings a pretrained detector records beside its weights.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"`contact_detector_path` {str(path)!r} is not a file.")
+    sidecar = detector_settings_path(path)
+    if expected and sidecar.is_file():
+        recorded = json.loads(sidecar.read_text())
+        for key, value in expected.items():
+            if key in recorded and recorded[key] != value:
+                raise ValueError(
+                    f"the contact detector at {str(path)!r} was pretrained with {key}={recorded[key]}, but this "
+                    f"policy has {key}={value}: the detector must see frames prepared as in its pretraining."
+                )
     state = load_file(str(path))
     try:
         detector.load_state_dict(state, strict=True)

@@ -47,19 +47,33 @@ class TimmViTTactileEncoder(nn.Module):
         image_size: tuple[int, int],
         model_name: str | None = None,
         weights: str | None = None,
+        normalization: str | None = None,
     ):
         super().__init__()
         import timm
 
-        model_name = model_name or _architecture_from_folder(weights)
+        folder = _folder_config(weights)
+        model_name = model_name or folder.get("architecture")
         if model_name is None:
             raise ValueError(
                 "`tactile_encoder_name` is needed: the weights at "
                 f"{weights!r} carry no timm config.json with an 'architecture'."
             )
+        _check_pretraining_settings(folder.get("caat", {}), weights, in_channels, image_size, normalization)
+        # timm's Hub folder convention: config.json's "model_args" are create_model keyword arguments.
+        model_args = {
+            k: v
+            for k, v in folder.get("model_args", {}).items()
+            if k not in ("img_size", "in_chans", "num_classes", "pretrained")
+        }
         try:
             self.vit = timm.create_model(
-                model_name, pretrained=False, num_classes=0, img_size=tuple(image_size), in_chans=in_channels
+                model_name,
+                pretrained=False,
+                num_classes=0,
+                img_size=tuple(image_size),
+                in_chans=in_channels,
+                **model_args,
             )
         except RuntimeError as e:
             raise ValueError(f"unknown timm model `tactile_encoder_name`={model_name!r}: {e}") from e
@@ -84,20 +98,44 @@ class TimmViTTactileEncoder(nn.Module):
         return tokens.transpose(1, 2).reshape(x.shape[0], self.out_dim, gh, gw)
 
 
-def _architecture_from_folder(weights: str | None) -> str | None:
+def _folder_config(weights: str | None) -> dict:
+    """The timm ``config.json`` next to the weights (local folder or Hub repo), or {}."""
     if weights is None:
-        return None
+        return {}
     config = Path(weights) / "config.json"
     if config.is_file():
-        return json.loads(config.read_text()).get("architecture")
+        return json.loads(config.read_text())
     if not Path(weights).exists() and "/" in weights:
         from huggingface_hub import hf_hub_download
 
         try:
-            return json.loads(Path(hf_hub_download(weights, "config.json")).read_text()).get("architecture")
+            return json.loads(Path(hf_hub_download(weights, "config.json")).read_text())
         except Exception:  # noqa: BLE001 - a repo without a timm config is fine if a name was given
-            return None
-    return None
+            return {}
+    return {}
+
+
+def _check_pretraining_settings(
+    settings: dict, weights: str | None, channels: int, image_size: tuple[int, int], normalization: str | None
+) -> None:
+    """An encoder made by ``lerobot-caat-pretrain-tactile`` records the tactile transform it was trained
+    under; the policy must feed it the same frames."""
+    expected = {
+        "tactile_image_size": list(image_size),
+        "tactile_channels": channels,
+        "tactile_normalization": normalization,
+    }
+    for key, value in expected.items():
+        if key in settings and value is not None and settings[key] != value:
+            if key == "tactile_channels":
+                raise ValueError(
+                    f"the tactile encoder at {weights!r} was pretrained on {settings[key]}-channel tactile "
+                    f"images; this policy's tactile sensors have {value} channels."
+                )
+            raise ValueError(
+                f"the tactile encoder at {weights!r} was pretrained with {key}={settings[key]}, but this "
+                f"policy has {key}={value}: set `--policy.{key}={settings[key]}` (or pretrain at {value})."
+            )
 
 
 def _load_weights(weights: str) -> dict[str, Tensor]:
@@ -153,6 +191,7 @@ class TactileEncoder(nn.Module):
                 config.tactile_image_size,
                 model_name=config.tactile_encoder_name,
                 weights=config.tactile_encoder_path,
+                normalization=config.tactile_normalization,
             )
             native = tuple(self.backbone.grid)
         self.out_dim = self.backbone.out_dim

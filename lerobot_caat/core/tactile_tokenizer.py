@@ -72,7 +72,12 @@ class CAATModule(nn.Module):
         self.register_buffer("grid_pos", sincos_2d(rows, cols, dim_model), persistent=False)
         self.contact_detector = ContactDetector(channels, config.contact_detector_channels)
         if config.contact_detector_path:
-            load_contact_detector(self.contact_detector, config.contact_detector_path)
+            expected = {
+                "tactile_image_size": list(config.tactile_image_size),
+                "tactile_normalization": config.tactile_normalization,
+                "tactile_channels": channels,
+            }
+            load_contact_detector(self.contact_detector, config.contact_detector_path, expected)
             logger.info("Loaded contact detector from %s", config.contact_detector_path)
         if config.freeze_contact_detector:
             self.contact_detector.requires_grad_(False)

@@ -1,0 +1,92 @@
+"""What both pretraining commands share: output folder rules, resumable training state, batches, lr."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import torch
+from torch import nn
+
+STATE_FILE = "training_state.pt"
+# Settings a resumed run may change (the rest must equal the saved run's).
+RESUMABLE_CHANGES = ("resume", "steps", "device", "log_freq", "save_freq", "output_dir")
+
+
+def settings_of(config) -> dict:
+    """A config as the dict compared on resume (without the decode workers, which change nothing)."""
+    from dataclasses import asdict
+
+    settings = asdict(config)
+    settings.get("dataset", {}).pop("num_workers", None)
+    return settings
+
+
+def prepare_output_dir(output_dir: str | None, resume: bool) -> Path:
+    """LeRobot's rule: an existing run is continued only with ``--resume=true``, never overwritten."""
+    if not output_dir:
+        raise ValueError(
+            "`--output_dir` is required (checkpoints, the trained weights and metrics go there)."
+        )
+    out = Path(output_dir)
+    state = out / "checkpoints" / STATE_FILE
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise FileExistsError(
+            f"output directory {str(out)!r} already exists and `--resume` is false: pass `--resume=true` to "
+            "continue it, or choose another `--output_dir`."
+        )
+    if resume and not state.is_file():
+        raise FileNotFoundError(f"`--resume=true` but {str(state)!r} does not exist: nothing to resume.")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def save_training_state(
+    out: Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer, config: dict
+) -> None:
+    """Written atomically (temp file, then rename): an interruption never leaves a broken checkpoint."""
+    path = out / "checkpoints" / STATE_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "step": step,
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "rng": torch.get_rng_state(),
+            "config": config,
+        },
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def load_training_state(out: Path, model: nn.Module, optimizer: torch.optim.Optimizer, config: dict) -> int:
+    """Restore model, optimizer and RNG; the step to continue from. Refuses a run with other settings."""
+    state = torch.load(out / "checkpoints" / STATE_FILE, map_location="cpu", weights_only=False)
+    changed = sorted(
+        k
+        for k in set(config) | set(state["config"])
+        if k not in RESUMABLE_CHANGES and config.get(k) != state["config"].get(k)
+    )
+    if changed:
+        raise ValueError(
+            f"`--resume=true` with settings that differ from the run in {str(out)!r}: {changed} "
+            f"(saved: { {k: state['config'].get(k) for k in changed} })."
+        )
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["rng"])
+    return int(state["step"])
+
+
+def warmup_cosine(step: int, total: int, warmup: int) -> float:
+    """Learning-rate factor: linear warm-up, then cosine decay to 0."""
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
+
+
+def resolve_device(device: str | None) -> torch.device:
+    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))

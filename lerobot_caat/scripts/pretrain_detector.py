@@ -1,0 +1,189 @@
+"""Pretrain CAAT's contact detector (CNN-MLP on |T_t - T_ref|) on labelled tactile frames of LeRobot datasets.
+
+Example::
+
+    lerobot-caat-pretrain-detector \\
+        --dataset.repo_ids='[local/liftbottle-v0_150ep_seed0]' \\
+        --dataset.roots='[outputs/bench/data/LiftBottle-v0_150ep_seed0]' \\
+        --output_dir=outputs/pretrain/contact_detector
+
+then train a policy with the detector frozen, as in the paper::
+
+    lerobot-train ... --policy.contact_detector_path=outputs/pretrain/contact_detector/contact_detector.safetensors \\
+        --policy.freeze_contact_detector=true
+
+Each sample is a frame, the first frame of its episode as the no-contact reference (the policy's
+``first_frame`` mode) and the ``--dataset.contact_label_key`` label (per sensor, or per frame: contact on
+any sensor). The loss and the accuracy are the policy's own (:func:`contact_loss_and_accuracy`). Resumable
+(``--resume=true``); at the end it writes ``contact_detector.safetensors`` and ``contact_detector.json``
+(the tactile transform it was trained under, checked when a policy loads it, and the held-out accuracy,
+recall in contact and false-alarm rate out of contact).
+"""
+
+import json
+from dataclasses import dataclass, field
+
+import torch
+from lerobot.configs import parser
+from tqdm import tqdm
+
+from lerobot_caat.core.constants import TACTILE_NORMALIZATIONS
+from lerobot_caat.core.contact_detector import (
+    ContactDetector,
+    contact_loss_and_accuracy,
+    detector_settings_path,
+    save_contact_detector,
+)
+from lerobot_caat.core.tactile_images import prepare_tactile
+from lerobot_caat.pretrain.data import TactileDatasetsConfig, TactileFrames, load_tactile_frames
+from lerobot_caat.pretrain.probes import frame_contact
+from lerobot_caat.pretrain.training import (
+    load_training_state,
+    prepare_output_dir,
+    resolve_device,
+    save_training_state,
+    settings_of,
+    warmup_cosine,
+)
+
+DETECTOR_FILE = "contact_detector.safetensors"
+
+
+@dataclass
+class PretrainDetectorConfig:
+    dataset: TactileDatasetsConfig = field(default_factory=TactileDatasetsConfig)
+    # Checkpoints and the detector (`<output_dir>/contact_detector.safetensors` + `.json`) go here.
+    output_dir: str | None = None
+    # Continue the run in `output_dir` from its last saved state.
+    resume: bool = False
+    # (height, width) frames are resized to: must equal the policy's `tactile_image_size`.
+    tactile_image_size: tuple[int, int] = (64, 64)
+    # Pixel normalisation: must equal the policy's `tactile_normalization`.
+    tactile_normalization: str = "symmetric"
+    # Width of the detector's first conv layer: must equal the policy's `contact_detector_channels`.
+    contact_detector_channels: int = 16
+    # z = p > contact_threshold (the policy's `contact_threshold`), for the reported accuracy.
+    contact_threshold: float = 0.5
+    # Optimiser steps, frames per step, AdamW learning rate (linear warm-up, cosine decay).
+    steps: int = 1000
+    batch_size: int = 64
+    lr: float = 1e-3
+    warmup_steps: int = 50
+    # Write the training state every this many steps; update the progress bar every this many.
+    save_freq: int = 250
+    log_freq: int = 25
+    seed: int = 0
+    # "cuda", "cpu", ...; None: CUDA when available.
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.tactile_normalization not in TACTILE_NORMALIZATIONS:
+            raise ValueError(
+                f"`tactile_normalization` must be one of {list(TACTILE_NORMALIZATIONS)}, got "
+                f"{self.tactile_normalization!r}."
+            )
+        if not 0.0 <= self.contact_threshold <= 1.0:
+            raise ValueError(f"`contact_threshold` must be in [0, 1], got {self.contact_threshold}.")
+        for name in ("steps", "batch_size", "save_freq", "log_freq", "contact_detector_channels"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+
+
+def _batch(cfg: PretrainDetectorConfig, data: TactileFrames, index: torch.Tensor, device: torch.device):
+    size, norm = tuple(cfg.tactile_image_size), cfg.tactile_normalization
+    frames = prepare_tactile(data.frames[index].to(device), size, norm)
+    refs = prepare_tactile(data.reference_of(index).to(device), size, norm)
+    return frames, refs, data.labels[index].to(device)
+
+
+@torch.no_grad()
+def evaluate_detector(
+    cfg: PretrainDetectorConfig, detector: ContactDetector, data: TactileFrames, device: torch.device
+) -> dict:
+    """Frame-level z (any sensor in contact) against the labels of the held-out episodes."""
+    detector.eval()
+    test = data.split(True)
+    predicted = []
+    for i in range(0, len(test), 256):
+        frames, refs, _ = _batch(cfg, data, test[i : i + 256], device)
+        predicted.append((torch.sigmoid(detector(frames, refs)) > cfg.contact_threshold).any(dim=1).cpu())
+    z = torch.cat(predicted)
+    truth = frame_contact(data.labels[test])
+    return {
+        "held_out_frames": len(test),
+        "accuracy": (z == truth).float().mean().item(),
+        "recall_in_contact": z[truth].float().mean().item() if truth.any() else float("nan"),
+        "false_alarm_no_contact": z[~truth].float().mean().item() if (~truth).any() else float("nan"),
+        "contact_rate": truth.float().mean().item(),
+    }
+
+
+def pretrain_detector(cfg: PretrainDetectorConfig) -> dict:
+    out = prepare_output_dir(cfg.output_dir, cfg.resume)
+    data = load_tactile_frames(cfg.dataset)
+    if data.labels is None:
+        raise KeyError(
+            f"the datasets have no contact label `{cfg.dataset.contact_label_key}`: name it with "
+            "`--dataset.contact_label_key=<key>` (per sensor or per frame)."
+        )
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    detector = ContactDetector(data.frames.shape[2], cfg.contact_detector_channels).to(device)
+    optimizer = torch.optim.AdamW(detector.parameters(), lr=cfg.lr)
+    settings = settings_of(cfg)
+    step = load_training_state(out, detector, optimizer, settings) if cfg.resume else 0
+    train = data.split(False)
+    bar = tqdm(total=cfg.steps, initial=step, desc="pretraining contact detector", unit="step")
+    detector.train()
+    while step < cfg.steps:
+        for group in optimizer.param_groups:
+            group["lr"] = cfg.lr * warmup_cosine(step, cfg.steps, cfg.warmup_steps)
+        frames, refs, labels = _batch(cfg, data, train[torch.randint(len(train), (cfg.batch_size,))], device)
+        logits = detector(frames, refs)
+        contact = torch.sigmoid(logits) > cfg.contact_threshold
+        loss, accuracy = contact_loss_and_accuracy(logits, labels, contact, cfg.contact_threshold)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        step += 1
+        bar.update()
+        if step % cfg.log_freq == 0:
+            bar.set_postfix(loss=f"{loss.item():.4f}", accuracy=f"{accuracy.item():.3f}")
+        if step % cfg.save_freq == 0 or step == cfg.steps:
+            save_training_state(out, step, detector, optimizer, settings)
+    bar.close()
+    metrics = evaluate_detector(cfg, detector, data, device)
+    path = out / DETECTOR_FILE
+    save_contact_detector(detector, path)
+    record = {
+        "tactile_image_size": list(cfg.tactile_image_size),
+        "tactile_normalization": cfg.tactile_normalization,
+        "tactile_channels": int(data.frames.shape[2]),
+        "contact_detector_channels": cfg.contact_detector_channels,
+        "tactile_keys": data.keys,
+        "steps": cfg.steps,
+        "held_out": metrics,
+    }
+    detector_settings_path(path).write_text(json.dumps(record, indent=2) + "\n")
+    print(
+        f"contact detector written to {path} (use --policy.contact_detector_path={path} "
+        "--policy.freeze_contact_detector=true)"
+    )
+    print(json.dumps(metrics, indent=2))
+    return metrics
+
+
+@parser.wrap()
+def _main(cfg: PretrainDetectorConfig) -> None:
+    from lerobot.utils.utils import init_logging
+
+    init_logging()
+    pretrain_detector(cfg)
+
+
+def main() -> None:
+    _main()
+
+
+if __name__ == "__main__":
+    main()

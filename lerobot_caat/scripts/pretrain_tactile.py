@@ -1,0 +1,246 @@
+"""Pretrain a ViT tactile encoder self-supervised (masked autoencoder) on the tactile streams of LeRobot datasets.
+
+Example (the CPU-scale encoder of ``configs/caat_act_pretrained_cpu.json``)::
+
+    lerobot-caat-pretrain-tactile \\
+        --dataset.repo_ids='[local/liftbottle-v0_150ep_seed0]' \\
+        --dataset.roots='[outputs/bench/data/LiftBottle-v0_150ep_seed0]' \\
+        --output_dir=outputs/pretrain/tactile_vit --steps=3000
+
+then train with the encoder frozen, as in the paper::
+
+    lerobot-train ... --policy.tactile_encoder=timm \\
+        --policy.tactile_encoder_path=outputs/pretrain/tactile_vit/encoder
+
+Frames go through the policy's own tactile transform (``--tactile_image_size``, ``--tactile_normalization``,
+recorded in the encoder's ``config.json`` and checked when a policy loads it). Every ``--save_freq`` steps the
+training state is written atomically; ``--resume=true`` continues an interrupted run. At the end the command
+evaluates on the held-out episodes (the last ``--dataset.val_fraction`` of each dataset) and writes
+``metrics.json``: masked-patch reconstruction error (against copying the episode's no-contact reference into
+the masked patches), and what the frozen tokens, pooled to ``--token_grid`` as the policy pools them, carry:
+Dynamic Tactile Masking keep ratios off / in contact at ``--mask_threshold`` and linear-probe scores for the
+contact label and (``--probe_action_index``) an action dimension.
+"""
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from lerobot.configs import parser
+from tqdm import tqdm
+
+from lerobot_caat.core.config import CAATConfig
+from lerobot_caat.core.constants import TACTILE_NORMALIZATIONS
+from lerobot_caat.core.tactile_encoder import TactileEncoder
+from lerobot_caat.core.tactile_images import prepare_tactile
+from lerobot_caat.pretrain.data import TactileDatasetsConfig, TactileFrames, load_tactile_frames
+from lerobot_caat.pretrain.mae import TactileMAE, TactileViTConfig
+from lerobot_caat.pretrain.probes import encode_all, token_report
+from lerobot_caat.pretrain.training import (
+    load_training_state,
+    prepare_output_dir,
+    resolve_device,
+    save_training_state,
+    settings_of,
+    warmup_cosine,
+)
+
+ENCODER_FOLDER = "encoder"
+METRICS_FILE = "metrics.json"
+
+
+@dataclass
+class PretrainTactileConfig:
+    dataset: TactileDatasetsConfig = field(default_factory=TactileDatasetsConfig)
+    # Checkpoints, the encoder folder (`<output_dir>/encoder`) and metrics.json go here.
+    output_dir: str | None = None
+    # Continue the run in `output_dir` from its last saved state.
+    resume: bool = False
+    # (height, width) frames are resized to: must equal the policy's `tactile_image_size`.
+    tactile_image_size: tuple[int, int] = (64, 64)
+    # Pixel normalisation: must equal the policy's `tactile_normalization`.
+    tactile_normalization: str = "symmetric"
+    # The ViT's sizes.
+    vit: TactileViTConfig = field(default_factory=TactileViTConfig)
+    # Fraction of patches hidden from the encoder (MAE: 0.75).
+    mask_ratio: float = 0.75
+    # Reconstruct per-patch normalised pixels (MAE's option); False keeps absolute intensity changes.
+    norm_pix_loss: bool = False
+    # Width and depth of the MAE decoder (thrown away after pretraining).
+    decoder_dim: int = 128
+    decoder_depth: int = 2
+    # Optimiser steps, images per step.
+    steps: int = 3000
+    batch_size: int = 64
+    # AdamW learning rate (linear warm-up, cosine decay) and weight decay.
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    warmup_steps: int = 100
+    # Write the training state every this many steps.
+    save_freq: int = 500
+    # Update the progress bar's loss every this many steps.
+    log_freq: int = 50
+    seed: int = 0
+    # "cuda", "cpu", ...; None: CUDA when available.
+    device: str | None = None
+    # Evaluation: the policy's rho, token grid and the action dimension probed (None: no action probe).
+    mask_threshold: float = 0.8
+    token_grid: tuple[int, int] | None = (4, 4)
+    probe_action_index: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.tactile_normalization not in TACTILE_NORMALIZATIONS:
+            raise ValueError(
+                f"`tactile_normalization` must be one of {list(TACTILE_NORMALIZATIONS)}, got "
+                f"{self.tactile_normalization!r}."
+            )
+        if not 0.0 < self.mask_ratio < 1.0:
+            raise ValueError(f"`mask_ratio` must be in (0, 1), got {self.mask_ratio}.")
+        if any(s % self.vit.patch_size for s in self.tactile_image_size):
+            raise ValueError(
+                f"`tactile_image_size` {tuple(self.tactile_image_size)} must be divisible by `vit.patch_size` "
+                f"{self.vit.patch_size}."
+            )
+        for name in ("steps", "batch_size", "save_freq", "log_freq"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+
+    def image_settings(self, channels: int) -> dict:
+        """Recorded in the encoder's config.json and checked by the policy that loads it."""
+        return {
+            "tactile_image_size": list(self.tactile_image_size),
+            "tactile_normalization": self.tactile_normalization,
+            "tactile_channels": channels,
+            "objective": "mae",
+            "mask_ratio": self.mask_ratio,
+            "norm_pix_loss": self.norm_pix_loss,
+        }
+
+    def policy_config(self, encoder_folder: Path) -> CAATConfig:
+        """The CAAT settings of a policy using this encoder (what the evaluation encodes with)."""
+        return CAATConfig(
+            tactile_encoder="timm",
+            tactile_encoder_path=str(encoder_folder),
+            tactile_image_size=tuple(self.tactile_image_size),
+            tactile_normalization=self.tactile_normalization,
+            tactile_token_grid=None if self.token_grid is None else tuple(self.token_grid),
+            mask_threshold=self.mask_threshold,
+        )
+
+
+def _prepare(cfg: PretrainTactileConfig, device: torch.device):
+    size, norm = tuple(cfg.tactile_image_size), cfg.tactile_normalization
+    return lambda frames: prepare_tactile(frames.to(device), size, norm)
+
+
+def train_mae(cfg: PretrainTactileConfig, data: TactileFrames, out: Path) -> TactileMAE:
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    channels = data.frames.shape[2]
+    model = TactileMAE(
+        cfg.vit, cfg.tactile_image_size, channels, cfg.decoder_dim, cfg.decoder_depth, cfg.norm_pix_loss
+    ).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    settings = settings_of(cfg)
+    step = load_training_state(out, model, optimizer, settings) if cfg.resume else 0
+    prepare = _prepare(cfg, device)
+    images = data.frames[data.split(False)].flatten(0, 1)  # every sensor image of the training episodes
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=step, desc="pretraining tactile encoder (MAE)", unit="step")
+    while step < cfg.steps:
+        for group in optimizer.param_groups:
+            group["lr"] = cfg.lr * warmup_cosine(step, cfg.steps, cfg.warmup_steps)
+        batch = prepare(images[torch.randint(len(images), (cfg.batch_size,))])
+        loss, _, _ = model(batch, cfg.mask_ratio)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        step += 1
+        bar.update()
+        if step % cfg.log_freq == 0:
+            bar.set_postfix(loss=f"{loss.item():.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}")
+        if step % cfg.save_freq == 0 or step == cfg.steps:
+            save_training_state(out, step, model, optimizer, settings)
+    bar.close()
+    return model.eval()
+
+
+@torch.no_grad()
+def reconstruction_report(cfg: PretrainTactileConfig, model: TactileMAE, data: TactileFrames) -> dict:
+    """Masked-patch error on held-out frames, and the error of copying the no-contact reference instead."""
+    device = next(model.parameters()).device
+    prepare = _prepare(cfg, device)
+    test = data.split(True)
+    generator_state = torch.get_rng_state()
+    torch.manual_seed(cfg.seed + 1)  # the same masks for every evaluation of this run
+    errors, reference_errors = [], []
+    for i in range(0, len(test), 64):
+        index = test[i : i + 64]
+        frames = prepare(data.frames[index].flatten(0, 1))
+        refs = prepare(data.reference_of(index).flatten(0, 1))
+        _, pred, mask = model(frames, cfg.mask_ratio)
+        target = model.patchify(frames)
+        if not cfg.norm_pix_loss:
+            errors.append(((pred - target) ** 2).mean(-1)[mask])
+        reference_errors.append(((model.patchify(refs) - target) ** 2).mean(-1)[mask])
+    torch.set_rng_state(generator_state)
+    span = 2.0 if cfg.tactile_normalization == "symmetric" else 1.0  # pixel range after normalisation
+
+    def psnr(mse: float) -> float:
+        return 10 * math.log10(span**2 / max(mse, 1e-12))
+
+    report = {"reference_copy_masked_mse": torch.cat(reference_errors).mean().item()}
+    report["reference_copy_masked_psnr_db"] = psnr(report["reference_copy_masked_mse"])
+    if errors:
+        report["mae_masked_mse"] = torch.cat(errors).mean().item()
+        report["mae_masked_psnr_db"] = psnr(report["mae_masked_mse"])
+    return report
+
+
+def evaluate_encoder(cfg: PretrainTactileConfig, folder: Path, data: TactileFrames) -> dict:
+    """Load the saved encoder as a policy would (frozen, pooled) and report what its tokens carry."""
+    device = resolve_device(cfg.device)
+    encoder = TactileEncoder(cfg.policy_config(folder), data.frames.shape[2]).to(device).eval()
+    prepare = _prepare(cfg, device)
+    tokens = encode_all(encoder, data.frames, prepare, device=device)
+    references = encode_all(encoder, data.references, prepare, device=device)[data.episode]
+    return token_report(tokens, references, data, cfg.mask_threshold, cfg.probe_action_index)
+
+
+def pretrain_tactile(cfg: PretrainTactileConfig) -> dict:
+    out = prepare_output_dir(cfg.output_dir, cfg.resume)
+    data = load_tactile_frames(cfg.dataset)
+    model = train_mae(cfg, data, out)
+    folder = model.save_encoder(out / ENCODER_FOLDER, cfg.image_settings(data.frames.shape[2]))
+    metrics = {
+        "steps": cfg.steps,
+        "train_frames": len(data.split(False)),
+        "held_out_frames": len(data.split(True)),
+        "tactile_keys": data.keys,
+        "reconstruction": reconstruction_report(cfg, model, data),
+        "frozen_tokens": evaluate_encoder(cfg, folder, data),
+    }
+    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
+    print(
+        f"encoder written to {folder} (use --policy.tactile_encoder=timm --policy.tactile_encoder_path={folder})"
+    )
+    print(json.dumps(metrics, indent=2))
+    return metrics
+
+
+@parser.wrap()
+def _main(cfg: PretrainTactileConfig) -> None:
+    from lerobot.utils.utils import init_logging
+
+    init_logging()
+    pretrain_tactile(cfg)
+
+
+def main() -> None:
+    _main()
+
+
+if __name__ == "__main__":
+    main()
