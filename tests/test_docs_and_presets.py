@@ -55,3 +55,26 @@ def test_paper_preset_has_the_paper_settings():
     assert (p.optimizer_lr, p.optimizer_weight_decay, p.mask_threshold) == (1e-5, 1e-4, 0.8)
     assert tuple(p.gamma_no_contact) == (0.7, 0.3) and tuple(p.gamma_contact) == (0.3, 0.7)
     assert tuple(p.tactile_image_size) == (256, 256) and tuple(p.tactile_token_grid) == (16, 16)
+
+
+@pytest.mark.parametrize("preset", sorted(p.name for p in (ROOT / "configs").glob("*_paper*.json")))
+def test_paper_presets_use_a_pretrained_frozen_encoder_and_detector_made_by_documented_commands(preset):
+    policy = json.loads((ROOT / "configs" / preset).read_text())["policy"]
+    assert policy["tactile_encoder"] == "timm" and policy.get("freeze_tactile_encoder") in (None, True)
+    assert policy["freeze_contact_detector"] is True and policy["masked_tactile_tokens"] == "zero"
+    readme = (ROOT / "README.md").read_text()
+    encoder_out = policy["tactile_encoder_path"].removesuffix("/encoder")
+    detector_out = policy["contact_detector_path"].removesuffix("/contact_detector.safetensors")
+    assert f"--output_dir={encoder_out}" in readme, f"README lacks the command that makes {encoder_out}"
+    assert f"--output_dir={detector_out}" in readme, f"README lacks the command that makes {detector_out}"
+
+
+def test_pi0_paper_preset_has_the_papers_optimiser():
+    """Paper: AdamW, fixed lr 1e-5, weight decay 1e-4 for every model (pi0's cosine schedule made constant)."""
+    cfg = TrainPipelineConfig.from_pretrained(
+        str(ROOT / "configs/caat_pi0_paper.json"), cli_args=["--dataset.repo_id=x"]
+    )
+    p = cfg.policy
+    assert (p.optimizer_lr, p.optimizer_weight_decay, p.optimizer_lr_caat) == (1e-5, 1e-4, None)
+    scheduler = p.get_scheduler_preset()
+    assert scheduler.num_warmup_steps == 0 and scheduler.decay_lr == scheduler.peak_lr == 1e-5

@@ -275,3 +275,18 @@ def test_paper_pipeline_collect_pretrain_train_frozen_eval(tmp_path):
         f"--output_dir={tmp_path / 'eval'}",
     )
     assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 2
+
+
+def test_missing_pretrained_parts_name_the_command_that_makes_them(tmp_path):
+    from lerobot_caat.core.config import CAATConfig
+    from lerobot_caat.core.contact_detector import ContactDetector, load_contact_detector
+    from lerobot_caat.core.tactile_encoder import TactileEncoder
+
+    missing = str(tmp_path / "outputs" / "pretrain" / "encoder")
+    config = CAATConfig(
+        tactile_encoder="timm", tactile_encoder_name="vit_tiny_patch16_224", tactile_encoder_path=missing
+    )
+    with pytest.raises(FileNotFoundError, match="lerobot-caat-pretrain-tactile --output_dir"):
+        TactileEncoder(config, 3)
+    with pytest.raises(FileNotFoundError, match="lerobot-caat-pretrain-detector --output_dir"):
+        load_contact_detector(ContactDetector(3, 4), tmp_path / "det.safetensors")

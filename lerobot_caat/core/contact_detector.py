@@ -80,7 +80,10 @@ def load_contact_detector(detector: ContactDetector, path: str | Path, expected:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"`contact_detector_path` {str(path)!r} is not a file.")
+        raise FileNotFoundError(
+            f"`contact_detector_path` {str(path)!r} is not a file. Make one with "
+            "`lerobot-caat-pretrain-detector --output_dir=<dir>` and pass `<dir>/contact_detector.safetensors`."
+        )
     sidecar = detector_settings_path(path)
     if expected and sidecar.is_file():
         recorded = json.loads(sidecar.read_text())

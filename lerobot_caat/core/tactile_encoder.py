@@ -98,6 +98,11 @@ class TimmViTTactileEncoder(nn.Module):
         return tokens.transpose(1, 2).reshape(x.shape[0], self.out_dim, gh, gw)
 
 
+def _is_hub_repo_id(weights: str) -> bool:
+    """``namespace/name`` (one slash, not a relative or absolute path) and not a local path."""
+    return weights.count("/") == 1 and not weights.startswith((".", "/", "~")) and not Path(weights).exists()
+
+
 def _folder_config(weights: str | None) -> dict:
     """The timm ``config.json`` next to the weights (local folder or Hub repo), or {}."""
     if weights is None:
@@ -105,7 +110,7 @@ def _folder_config(weights: str | None) -> dict:
     config = Path(weights) / "config.json"
     if config.is_file():
         return json.loads(config.read_text())
-    if not Path(weights).exists() and "/" in weights:
+    if _is_hub_repo_id(weights):
         from huggingface_hub import hf_hub_download
 
         try:
@@ -149,9 +154,11 @@ def _load_weights(weights: str) -> dict[str, Tensor]:
             )
         path = found[0]
     elif not path.exists():
-        if "/" not in weights:
+        if not _is_hub_repo_id(weights):
             raise FileNotFoundError(
-                f"`tactile_encoder_path` {weights!r} is neither a local path nor a Hub repo id."
+                f"`tactile_encoder_path` {weights!r} does not exist (and is not a Hub repo id `namespace/name`). "
+                "Make a tactile encoder with `lerobot-caat-pretrain-tactile --output_dir=<dir>` and pass "
+                "`<dir>/encoder`."
             )
         from huggingface_hub import hf_hub_download
 
