@@ -106,3 +106,27 @@ def run_cli(name: str, *args: str, timeout: int = 600) -> subprocess.CompletedPr
             f"{name} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-8000:]}"
         )
     return proc
+
+
+def lerobot_train(
+    policy_type: str, dataset: tuple[str, Path], out: Path, *args: str, steps: int = 2, batch_size: int = 4
+) -> tuple[Path, subprocess.CompletedProcess]:
+    """Train ``policy_type`` with the real ``lerobot-train`` on a test dataset (repo_id, root), checkpointing
+    at the last step. ``args``: the policy's tiny sizes and anything else. Returns that checkpoint's
+    ``pretrained_model`` folder and the finished process."""
+    repo_id, root = dataset
+    proc = run_cli(
+        "lerobot-train",
+        f"--policy.type={policy_type}",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        f"--output_dir={out}",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={steps}",
+        "--log_freq=1",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        *args,
+    )
+    return out / "checkpoints" / f"{steps:06d}" / "pretrained_model", proc

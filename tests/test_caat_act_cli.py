@@ -16,28 +16,15 @@ from caat_test_utils import (
     TACTILE_KEYS,
     TACTILE_SIZE,
     TINY_ACT_ARGS,
+    lerobot_train,
     run_cli,
 )
 
 
-def train(dataset, out: Path, *extra: str, steps: int = 2) -> Path:
-    repo_id, root = dataset
-    run_cli(
-        "lerobot-train",
-        "--policy.type=caat_act",
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        f"--output_dir={out}",
-        f"--steps={steps}",
-        "--batch_size=4",
-        f"--save_freq={steps}",
-        "--log_freq=1",
-        "--num_workers=0",
-        "--wandb.enable=false",
-        *TINY_ACT_ARGS,
-        *extra,
-    )
-    return out / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+def train(dataset, out: Path, *extra: str, steps: int = 2, batch_size: int = 4) -> Path:
+    return lerobot_train(
+        "caat_act", dataset, out, *TINY_ACT_ARGS, *extra, steps=steps, batch_size=batch_size
+    )[0]
 
 
 @pytest.mark.parametrize(
@@ -139,11 +126,11 @@ def test_lerobot_train_refuses_augmented_tactile_frames(tactile_dataset, tmp_pat
             tactile_dataset,
             tmp_path / "out",
             "--dataset.episodes=[0]",
-            "--batch_size=10",
             "--dataset.image_transforms.enable=true",
             steps=1,
+            batch_size=10,
         )
     # The same run without augmentation trains.
     assert train(
-        tactile_dataset, tmp_path / "plain", "--dataset.episodes=[0]", "--batch_size=10", steps=1
+        tactile_dataset, tmp_path / "plain", "--dataset.episodes=[0]", steps=1, batch_size=10
     ).exists()

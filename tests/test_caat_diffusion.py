@@ -17,7 +17,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
-from caat_test_utils import run_cli, synthetic_tactile_frame, write_tactile_dataset  # noqa: E402
+from caat_test_utils import lerobot_train, run_cli, synthetic_tactile_frame, write_tactile_dataset  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401  (registers caat_diffusion before any config is parsed)
 from lerobot_caat.core.constants import GROUP_TACTILE, TACTILE_PREPARED_KEY  # noqa: E402
@@ -133,23 +133,8 @@ def dataset_root(tmp_path_factory) -> Path:
 
 
 def train(dataset_root: Path, output_dir: Path, steps: int, overrides: dict | None = None, *extra: str):
-    return run_cli(
-        "lerobot-train",
-        "--policy.type=caat_diffusion",
-        *cli_args(overrides),
-        f"--dataset.repo_id={REPO_ID}",
-        f"--dataset.root={dataset_root}",
-        "--dataset.use_imagenet_stats=false",
-        f"--output_dir={output_dir}",
-        f"--steps={steps}",
-        f"--save_freq={steps}",
-        "--batch_size=4",
-        "--num_workers=0",
-        "--log_freq=1",
-        "--seed=1",
-        "--wandb.enable=false",
-        *extra,
-    )
+    args = [*cli_args(overrides), "--dataset.use_imagenet_stats=false", "--seed=1", *extra]
+    return lerobot_train("caat_diffusion", (REPO_ID, dataset_root), output_dir, *args, steps=steps)[1]
 
 
 @pytest.fixture(scope="module")

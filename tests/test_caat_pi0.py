@@ -19,7 +19,7 @@ from caat_pi0_test_utils import (  # noqa: E402
     tiny_cli_args,
     tiny_stock_pi0,
 )
-from caat_test_utils import TACTILE_KEYS, run_cli  # noqa: E402
+from caat_test_utils import TACTILE_KEYS, lerobot_train  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key  # noqa: E402
@@ -44,23 +44,8 @@ def tokenizer(tmp_path_factory) -> Path:
 
 
 def train(dataset, tokenizer: Path, out: Path, *extra: str, steps: int = 2) -> tuple[Path, str]:
-    repo_id, root = dataset
-    proc = run_cli(
-        "lerobot-train",
-        "--policy.type=caat_pi0",
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        f"--output_dir={out}",
-        f"--steps={steps}",
-        "--batch_size=4",
-        f"--save_freq={steps}",
-        "--log_freq=1",
-        "--num_workers=0",
-        "--wandb.enable=false",
-        *tiny_cli_args(tokenizer),
-        *extra,
-    )
-    return out / "checkpoints" / f"{steps:06d}" / "pretrained_model", proc.stdout + proc.stderr
+    ckpt, proc = lerobot_train("caat_pi0", dataset, out, *tiny_cli_args(tokenizer), *extra, steps=steps)
+    return ckpt, proc.stdout + proc.stderr
 
 
 @pytest.fixture(scope="module")
@@ -330,6 +315,10 @@ def test_paper_preset_runs_at_pi0_size_on_the_meta_device(monkeypatch):
     path = Path(__file__).parents[1] / "configs" / "caat_pi0_paper.json"
     with draccus.config_type("json"):
         config = draccus.parse(TrainPipelineConfig, str(path), args=["--dataset.repo_id=local/x"]).policy
+    # The preset's pretrained parts (README, "The paper's pipeline") at their architecture, without weights:
+    # the ViT-S/8 the paper-scale pretraining command makes, and an untrained detector.
+    config.tactile_encoder_path, config.tactile_encoder_name = None, "vit_small_patch8_224"
+    config.contact_detector_path = None
     cameras = ["observation.images.front", "observation.images.wrist"]
     visual, state = FeatureType.VISUAL, FeatureType.STATE
     config.input_features = {

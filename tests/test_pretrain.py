@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from caat_test_utils import TACTILE_KEYS, TINY_ACT_ARGS, run_cli
+from caat_test_utils import TACTILE_KEYS, TINY_ACT_ARGS, lerobot_train, run_cli
 from safetensors.torch import load_file
 
 from lerobot_caat.pretrain.data import TactileDatasetsConfig, load_tactile_frames
@@ -59,23 +59,7 @@ def _pretrain_detector(dataset, out: Path, *extra: str) -> Path:
 
 
 def _train(dataset, out: Path, *extra: str) -> Path:
-    repo_id, root = dataset
-    run_cli(
-        "lerobot-train",
-        "--policy.type=caat_act",
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        f"--output_dir={out}",
-        "--steps=2",
-        "--batch_size=4",
-        "--save_freq=2",
-        "--log_freq=1",
-        "--num_workers=0",
-        "--wandb.enable=false",
-        *TINY_ACT_ARGS,
-        *extra,
-    )
-    return out / "checkpoints" / "000002" / "pretrained_model"
+    return lerobot_train("caat_act", dataset, out, *TINY_ACT_ARGS, *extra)[0]
 
 
 def _frozen_args(encoder: Path, detector: Path) -> list[str]:

@@ -38,6 +38,25 @@ class PatchTactileEncoder(nn.Module):
         return tokens.transpose(1, 2).reshape_as(grid)
 
 
+def create_timm_vit(
+    architecture: str, model_args: dict, image_size: tuple[int, int], channels: int, key: str
+) -> nn.Module:
+    """A randomly initialised timm ViT without classifier head (``key``: the setting that named it)."""
+    import timm
+
+    try:
+        return timm.create_model(
+            architecture,
+            pretrained=False,
+            num_classes=0,
+            img_size=tuple(image_size),
+            in_chans=channels,
+            **model_args,
+        )
+    except RuntimeError as e:
+        raise ValueError(f"unknown timm model `{key}`={architecture!r}: {e}") from e
+
+
 class TimmViTTactileEncoder(nn.Module):
     """A timm ViT's patch tokens (prefix/class tokens dropped) as a spatial grid."""
 
@@ -50,8 +69,6 @@ class TimmViTTactileEncoder(nn.Module):
         normalization: str | None = None,
     ):
         super().__init__()
-        import timm
-
         folder = _folder_config(weights)
         model_name = model_name or folder.get("architecture")
         if model_name is None:
@@ -66,17 +83,9 @@ class TimmViTTactileEncoder(nn.Module):
             for k, v in folder.get("model_args", {}).items()
             if k not in ("img_size", "in_chans", "num_classes", "pretrained")
         }
-        try:
-            self.vit = timm.create_model(
-                model_name,
-                pretrained=False,
-                num_classes=0,
-                img_size=tuple(image_size),
-                in_chans=in_channels,
-                **model_args,
-            )
-        except RuntimeError as e:
-            raise ValueError(f"unknown timm model `tactile_encoder_name`={model_name!r}: {e}") from e
+        self.vit = create_timm_vit(
+            model_name, model_args, image_size, in_channels, key="tactile_encoder_name"
+        )
         if weights is not None:
             state = _load_weights(weights)
             missing, unexpected = self.vit.load_state_dict(_strip_prefixes(state), strict=False)

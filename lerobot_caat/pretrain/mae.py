@@ -24,6 +24,7 @@ import torch
 from safetensors.torch import save_file
 from torch import Tensor, nn
 
+from lerobot_caat.core.tactile_encoder import create_timm_vit
 from lerobot_caat.core.tactile_tokenizer import sincos_2d
 
 ENCODER_CONFIG = "config.json"
@@ -51,22 +52,6 @@ class TactileViTConfig:
         return {**args, "class_token": False, "global_pool": "avg"}
 
 
-def create_vit(architecture: str, model_args: dict, image_size: tuple[int, int], channels: int) -> nn.Module:
-    import timm
-
-    try:
-        return timm.create_model(
-            architecture,
-            pretrained=False,
-            num_classes=0,
-            img_size=tuple(image_size),
-            in_chans=channels,
-            **model_args,
-        )
-    except RuntimeError as e:
-        raise ValueError(f"unknown timm architecture {architecture!r}: {e}") from e
-
-
 class TactileMAE(nn.Module):
     """ViT encoder on the visible patches, a light transformer decoder predicting the masked patches."""
 
@@ -83,7 +68,9 @@ class TactileMAE(nn.Module):
         from timm.models.vision_transformer import Block
 
         self.vit_config = vit
-        self.encoder = create_vit(vit.architecture, vit.model_args(), image_size, channels)
+        self.encoder = create_timm_vit(
+            vit.architecture, vit.model_args(), image_size, channels, key="vit.architecture"
+        )
         if self.encoder.num_prefix_tokens:
             raise ValueError("the MAE encoder must have no prefix tokens (class_token=False).")
         self.patch = vit.patch_size

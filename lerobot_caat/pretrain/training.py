@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
-from torch import nn
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from lerobot_caat.core.constants import TACTILE_NORMALIZATIONS
 
 STATE_FILE = "training_state.pt"
 # Settings a resumed run may change (the rest must equal the saved run's).
@@ -90,3 +94,49 @@ def warmup_cosine(step: int, total: int, warmup: int) -> float:
 
 def resolve_device(device: str | None) -> torch.device:
     return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+
+def check_pretraining_config(cfg, positive: tuple[str, ...]) -> None:
+    """The checks both commands' configs share: the tactile normalisation and fields that must be >= 1."""
+    if cfg.tactile_normalization not in TACTILE_NORMALIZATIONS:
+        raise ValueError(
+            f"`tactile_normalization` must be one of {list(TACTILE_NORMALIZATIONS)}, got "
+            f"{cfg.tactile_normalization!r}."
+        )
+    for name in ("steps", "batch_size", "save_freq", "log_freq", *positive):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"`{name}` must be >= 1, got {getattr(cfg, name)}.")
+
+
+def train_steps(
+    cfg,
+    out: Path,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    loss_fn: Callable[[], tuple[Tensor, dict[str, float]]],
+    desc: str,
+) -> None:
+    """Run ``cfg.steps`` optimiser steps of ``loss_fn`` (resuming from ``out`` with ``cfg.resume``).
+
+    Warm-up + cosine learning rate, a progress bar showing the loss and ``loss_fn``'s metrics every
+    ``cfg.log_freq`` steps, and the training state saved every ``cfg.save_freq`` steps and at the end.
+    """
+    settings = settings_of(cfg)
+    step = load_training_state(out, model, optimizer, settings) if cfg.resume else 0
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=step, desc=desc, unit="step")
+    while step < cfg.steps:
+        for group in optimizer.param_groups:
+            group["lr"] = cfg.lr * warmup_cosine(step, cfg.steps, cfg.warmup_steps)
+        loss, metrics = loss_fn()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        step += 1
+        bar.update()
+        if step % cfg.log_freq == 0:
+            bar.set_postfix(loss=f"{loss.item():.4f}", **{k: f"{v:.3f}" for k, v in metrics.items()})
+        if step % cfg.save_freq == 0 or step == cfg.steps:
+            save_training_state(out, step, model, optimizer, settings)
+    bar.close()
+    model.eval()

@@ -25,9 +25,7 @@ from dataclasses import dataclass, field
 
 import torch
 from lerobot.configs import parser
-from tqdm import tqdm
 
-from lerobot_caat.core.constants import TACTILE_NORMALIZATIONS
 from lerobot_caat.core.contact_detector import (
     ContactDetector,
     contact_loss_and_accuracy,
@@ -38,12 +36,10 @@ from lerobot_caat.core.tactile_images import prepare_tactile
 from lerobot_caat.pretrain.data import TactileDatasetsConfig, TactileFrames, load_tactile_frames
 from lerobot_caat.pretrain.probes import frame_contact
 from lerobot_caat.pretrain.training import (
-    load_training_state,
+    check_pretraining_config,
     prepare_output_dir,
     resolve_device,
-    save_training_state,
-    settings_of,
-    warmup_cosine,
+    train_steps,
 )
 
 DETECTOR_FILE = "contact_detector.safetensors"
@@ -77,16 +73,9 @@ class PretrainDetectorConfig:
     device: str | None = None
 
     def __post_init__(self) -> None:
-        if self.tactile_normalization not in TACTILE_NORMALIZATIONS:
-            raise ValueError(
-                f"`tactile_normalization` must be one of {list(TACTILE_NORMALIZATIONS)}, got "
-                f"{self.tactile_normalization!r}."
-            )
+        check_pretraining_config(self, positive=("contact_detector_channels",))
         if not 0.0 <= self.contact_threshold <= 1.0:
             raise ValueError(f"`contact_threshold` must be in [0, 1], got {self.contact_threshold}.")
-        for name in ("steps", "batch_size", "save_freq", "log_freq", "contact_detector_channels"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
 
 
 def _batch(cfg: PretrainDetectorConfig, data: TactileFrames, index: torch.Tensor, device: torch.device):
@@ -130,28 +119,16 @@ def pretrain_detector(cfg: PretrainDetectorConfig) -> dict:
     torch.manual_seed(cfg.seed)
     detector = ContactDetector(data.frames.shape[2], cfg.contact_detector_channels).to(device)
     optimizer = torch.optim.AdamW(detector.parameters(), lr=cfg.lr)
-    settings = settings_of(cfg)
-    step = load_training_state(out, detector, optimizer, settings) if cfg.resume else 0
     train = data.split(False)
-    bar = tqdm(total=cfg.steps, initial=step, desc="pretraining contact detector", unit="step")
-    detector.train()
-    while step < cfg.steps:
-        for group in optimizer.param_groups:
-            group["lr"] = cfg.lr * warmup_cosine(step, cfg.steps, cfg.warmup_steps)
+
+    def loss_fn():
         frames, refs, labels = _batch(cfg, data, train[torch.randint(len(train), (cfg.batch_size,))], device)
         logits = detector(frames, refs)
         contact = torch.sigmoid(logits) > cfg.contact_threshold
         loss, accuracy = contact_loss_and_accuracy(logits, labels, contact, cfg.contact_threshold)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        step += 1
-        bar.update()
-        if step % cfg.log_freq == 0:
-            bar.set_postfix(loss=f"{loss.item():.4f}", accuracy=f"{accuracy.item():.3f}")
-        if step % cfg.save_freq == 0 or step == cfg.steps:
-            save_training_state(out, step, detector, optimizer, settings)
-    bar.close()
+        return loss, {"accuracy": accuracy.item()}
+
+    train_steps(cfg, out, detector, optimizer, loss_fn, "pretraining contact detector")
     metrics = evaluate_detector(cfg, detector, data, device)
     path = out / DETECTOR_FILE
     save_contact_detector(detector, path)

@@ -29,22 +29,18 @@ from pathlib import Path
 
 import torch
 from lerobot.configs import parser
-from tqdm import tqdm
 
 from lerobot_caat.core.config import CAATConfig
-from lerobot_caat.core.constants import TACTILE_NORMALIZATIONS
 from lerobot_caat.core.tactile_encoder import TactileEncoder
 from lerobot_caat.core.tactile_images import prepare_tactile
 from lerobot_caat.pretrain.data import TactileDatasetsConfig, TactileFrames, load_tactile_frames
 from lerobot_caat.pretrain.mae import TactileMAE, TactileViTConfig
 from lerobot_caat.pretrain.probes import encode_all, token_report
 from lerobot_caat.pretrain.training import (
-    load_training_state,
+    check_pretraining_config,
     prepare_output_dir,
     resolve_device,
-    save_training_state,
-    settings_of,
-    warmup_cosine,
+    train_steps,
 )
 
 ENCODER_FOLDER = "encoder"
@@ -91,11 +87,7 @@ class PretrainTactileConfig:
     probe_action_index: int | None = None
 
     def __post_init__(self) -> None:
-        if self.tactile_normalization not in TACTILE_NORMALIZATIONS:
-            raise ValueError(
-                f"`tactile_normalization` must be one of {list(TACTILE_NORMALIZATIONS)}, got "
-                f"{self.tactile_normalization!r}."
-            )
+        check_pretraining_config(self, positive=())
         if not 0.0 < self.mask_ratio < 1.0:
             raise ValueError(f"`mask_ratio` must be in (0, 1), got {self.mask_ratio}.")
         if any(s % self.vit.patch_size for s in self.tactile_image_size):
@@ -103,9 +95,6 @@ class PretrainTactileConfig:
                 f"`tactile_image_size` {tuple(self.tactile_image_size)} must be divisible by `vit.patch_size` "
                 f"{self.vit.patch_size}."
             )
-        for name in ("steps", "batch_size", "save_freq", "log_freq"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
 
     def image_settings(self, channels: int) -> dict:
         """Recorded in the encoder's config.json and checked by the policy that loads it."""
@@ -143,28 +132,15 @@ def train_mae(cfg: PretrainTactileConfig, data: TactileFrames, out: Path) -> Tac
         cfg.vit, cfg.tactile_image_size, channels, cfg.decoder_dim, cfg.decoder_depth, cfg.norm_pix_loss
     ).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    settings = settings_of(cfg)
-    step = load_training_state(out, model, optimizer, settings) if cfg.resume else 0
     prepare = _prepare(cfg, device)
     images = data.frames[data.split(False)].flatten(0, 1)  # every sensor image of the training episodes
-    model.train()
-    bar = tqdm(total=cfg.steps, initial=step, desc="pretraining tactile encoder (MAE)", unit="step")
-    while step < cfg.steps:
-        for group in optimizer.param_groups:
-            group["lr"] = cfg.lr * warmup_cosine(step, cfg.steps, cfg.warmup_steps)
-        batch = prepare(images[torch.randint(len(images), (cfg.batch_size,))])
-        loss, _, _ = model(batch, cfg.mask_ratio)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        step += 1
-        bar.update()
-        if step % cfg.log_freq == 0:
-            bar.set_postfix(loss=f"{loss.item():.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}")
-        if step % cfg.save_freq == 0 or step == cfg.steps:
-            save_training_state(out, step, model, optimizer, settings)
-    bar.close()
-    return model.eval()
+
+    def loss_fn():
+        loss, _, _ = model(prepare(images[torch.randint(len(images), (cfg.batch_size,))]), cfg.mask_ratio)
+        return loss, {}
+
+    train_steps(cfg, out, model, optimizer, loss_fn, "pretraining tactile encoder (MAE)")
+    return model
 
 
 @torch.no_grad()
