@@ -19,23 +19,21 @@ TINY_VIT = ["--vit.patch_size=4", "--vit.embed_dim=32", "--vit.depth=1", "--vit.
 IMAGE = ["--tactile_image_size=[16,16]"]
 
 
-def _data_args(dataset) -> list[str]:
+def _pretrain(command: str, dataset, out: Path, *args: str) -> None:
+    """A tiny run of a pretraining command: 4 steps of batch 8 at 16x16, a save every 2 steps."""
     repo_id, root = dataset
-    return [f"--dataset.repo_ids=[{repo_id}]", f"--dataset.roots=[{root}]", "--dataset.val_fraction=0.34"]
+    data = [f"--dataset.repo_ids=[{repo_id}]", f"--dataset.roots=[{root}]", "--dataset.val_fraction=0.34"]
+    common = ["--steps=4", "--batch_size=8", "--save_freq=2", "--dataset.num_workers=0", *IMAGE]
+    run_cli(command, *data, f"--output_dir={out}", *common, *args)
 
 
 def _pretrain_tactile(dataset, out: Path, *extra: str) -> Path:
-    run_cli(
+    _pretrain(
         "lerobot-caat-pretrain-tactile",
-        *_data_args(dataset),
-        f"--output_dir={out}",
-        "--steps=4",
-        "--batch_size=8",
-        "--save_freq=2",
+        dataset,
+        out,
         "--token_grid=[2,2]",
         "--probe_action_index=0",
-        "--dataset.num_workers=0",
-        *IMAGE,
         *TINY_VIT,
         *extra,
     )
@@ -43,18 +41,7 @@ def _pretrain_tactile(dataset, out: Path, *extra: str) -> Path:
 
 
 def _pretrain_detector(dataset, out: Path, *extra: str) -> Path:
-    run_cli(
-        "lerobot-caat-pretrain-detector",
-        *_data_args(dataset),
-        f"--output_dir={out}",
-        "--steps=4",
-        "--batch_size=8",
-        "--save_freq=2",
-        "--contact_detector_channels=4",
-        "--dataset.num_workers=0",
-        *IMAGE,
-        *extra,
-    )
+    _pretrain("lerobot-caat-pretrain-detector", dataset, out, "--contact_detector_channels=4", *extra)
     return out / "contact_detector.safetensors"
 
 
