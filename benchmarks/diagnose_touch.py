@@ -31,7 +31,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import lerobot_caat  # noqa: F401
 from lerobot_caat.bench.evaluate import load_policy
-from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE
+from lerobot_caat.core.constants import ModalityGroup
 from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
 
 GRIP = 4  # action / state index of the grip command (state: 6)
@@ -98,7 +98,11 @@ def run_policy(ckpt: str, task: str, ds: LeRobotDataset, indices: list[int], pat
         out["patch_kept"].append((changed & keep).sum(1))
         layout = rec["layout"]
         # CAAT's weights are each group's softmax times its gamma: normalise to a share of the readout.
-        for name, group in (("tactile", GROUP_TACTILE), ("camera", GROUP_CAMERA), ("proprio", GROUP_PROPRIO)):
+        for name, group in (
+            ("tactile", ModalityGroup.TACTILE),
+            ("camera", ModalityGroup.CAMERA),
+            ("proprio", ModalityGroup.PROPRIO),
+        ):
             cols = layout.group_slice(group)
             share = torch.stack(
                 [(w[:, :, cols].sum(-1) / w.sum(-1).clamp(min=1e-9)).mean(-1) for w in rec["weights"]]

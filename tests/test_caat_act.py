@@ -11,7 +11,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
 
-from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, ModalityGroup, reference_key
 from lerobot_caat.core.tactile_images import prepare_tactile
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
 from lerobot_caat.policies.caat_act.modeling_caat_act import CAATACTPolicy
@@ -155,7 +155,7 @@ def test_caat_readout_uses_contact_gammas_and_masked_tokens_follow_the_form(form
     with policy.capture_attention() as rec:
         policy.forward(batch)
     layout = rec["layout"]
-    cam, tac = layout.group_slice(1), layout.group_slice(2)
+    cam, tac = layout.group_slice(ModalityGroup.CAMERA), layout.group_slice(ModalityGroup.TACTILE)
     w = rec["weights"][0]  # (B, Lq, Lk)
     torch.testing.assert_close(w[:, :, cam].sum(-1)[:, 0], torch.tensor([0.7, 0.3, 0.7, 0.3]))
     torch.testing.assert_close(w[[0, 1, 3], :, tac].sum(-1)[:, 0], torch.tensor([0.3, 0.7, 0.7]))

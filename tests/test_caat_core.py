@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE
+from lerobot_caat.core.constants import ModalityGroup
 from lerobot_caat.core.contact_detector import (
     ContactDetector,
     contact_loss_and_accuracy,
@@ -141,7 +141,9 @@ def _manual_readout(mha, q, k, v, groups, scales, kpm=None):
 def test_partitioned_attention_is_a_separate_softmax_per_group():
     mha = _mha()
     q, k, v = torch.randn(3, 2, 8), torch.randn(7, 2, 8), torch.randn(7, 2, 8)
-    layout = ModalityLayout([(GROUP_PROPRIO, 0, 2), (GROUP_CAMERA, 2, 5), (GROUP_TACTILE, 5, 7)])
+    layout = ModalityLayout(
+        [(ModalityGroup.PROPRIO, 0, 2), (ModalityGroup.CAMERA, 2, 5), (ModalityGroup.TACTILE, 5, 7)]
+    )
     scales = group_scales(layout, torch.tensor([0.7, 0.3]), torch.tensor([0.3, 0.7]))
     out, weights = partitioned_attention(mha, q, k, v, layout, scales, need_weights=True)
     torch.testing.assert_close(
@@ -178,7 +180,9 @@ def test_projected_attention_without_layout_is_plain_multihead_attention():
 def test_fully_masked_group_contributes_exactly_zero():
     mha = _mha()
     q, k, v = torch.randn(3, 2, 8), torch.randn(7, 2, 8), torch.randn(7, 2, 8)
-    layout = ModalityLayout([(GROUP_PROPRIO, 0, 2), (GROUP_CAMERA, 2, 5), (GROUP_TACTILE, 5, 7)])
+    layout = ModalityLayout(
+        [(ModalityGroup.PROPRIO, 0, 2), (ModalityGroup.CAMERA, 2, 5), (ModalityGroup.TACTILE, 5, 7)]
+    )
     kpm = torch.zeros(2, 7, dtype=torch.bool)
     kpm[:, 5:] = True  # every tactile token masked
     scales = group_scales(layout, torch.tensor([0.3, 0.3]), torch.tensor([0.7, 0.7]))
@@ -188,11 +192,11 @@ def test_fully_masked_group_contributes_exactly_zero():
     assert torch.isfinite(out).all()
     assert torch.count_nonzero(weights[..., 5:]) == 0
     fast, _ = partitioned_attention(
-        mha, q, k, v, layout, scales, key_padding_mask=kpm, masked_groups=(GROUP_TACTILE,)
+        mha, q, k, v, layout, scales, key_padding_mask=kpm, masked_groups=(ModalityGroup.TACTILE,)
     )
     torch.testing.assert_close(fast, out, atol=1e-6, rtol=1e-5)
     # identical to the readout over proprio + camera alone
-    without = ModalityLayout([(GROUP_PROPRIO, 0, 2), (GROUP_CAMERA, 2, 5)])
+    without = ModalityLayout([(ModalityGroup.PROPRIO, 0, 2), (ModalityGroup.CAMERA, 2, 5)])
     ref, _ = partitioned_attention(mha, q, k[:5], v[:5], without, scales[:2])
     torch.testing.assert_close(fast, ref, atol=0, rtol=0)
     # and partially masked groups renormalise over their kept keys only
@@ -208,12 +212,14 @@ def test_partitioned_attention_gradients_are_finite_with_fully_masked_group():
     mha.train()
     q = torch.randn(3, 2, 8, requires_grad=True)
     k, v = torch.randn(7, 2, 8), torch.randn(7, 2, 8)
-    layout = ModalityLayout([(GROUP_PROPRIO, 0, 2), (GROUP_CAMERA, 2, 5), (GROUP_TACTILE, 5, 7)])
+    layout = ModalityLayout(
+        [(ModalityGroup.PROPRIO, 0, 2), (ModalityGroup.CAMERA, 2, 5), (ModalityGroup.TACTILE, 5, 7)]
+    )
     kpm = torch.zeros(2, 7, dtype=torch.bool)
     kpm[0, 5:] = True
     scales = group_scales(layout, torch.ones(2), torch.ones(2))
     out, _ = partitioned_attention(
-        mha, q, k, v, layout, scales, key_padding_mask=kpm, masked_groups=(GROUP_TACTILE,)
+        mha, q, k, v, layout, scales, key_padding_mask=kpm, masked_groups=(ModalityGroup.TACTILE,)
     )
     out.sum().backward()
     assert torch.isfinite(q.grad).all() and torch.isfinite(mha.in_proj_weight.grad).all()
@@ -254,6 +260,7 @@ def _core_config(**overrides):
         "tactile_encoder_dim": 16,
         "tactile_patch_size": 4,
         "tactile_image_size": (16, 16),
+        "tactile_normalization": "symmetric",
         "tactile_token_grid": None,
         "freeze_tactile_encoder": None,
         "tactile_encoder_name": None,

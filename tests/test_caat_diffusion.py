@@ -20,7 +20,7 @@ import torch  # noqa: E402
 from caat_test_utils import lerobot_train, run_cli, synthetic_tactile_frame, write_tactile_dataset  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401  (registers caat_diffusion before any config is parsed)
-from lerobot_caat.core.constants import GROUP_TACTILE, TACTILE_PREPARED_KEY  # noqa: E402
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, ModalityGroup  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import (  # noqa: E402
     CAATDiffusionPolicy,
@@ -415,7 +415,7 @@ def test_zeroed_tactile_tokens_stay_keys(fusion):
     with policy.capture_attention() as record:
         policy.predict_action_chunk(batch, noise=torch.randn(3, 10, ACTION_DIM))
     assert not record["keep"].any()
-    tactile = record["layout"].group_slice(GROUP_TACTILE)
+    tactile = record["layout"].group_slice(ModalityGroup.TACTILE)
     assert tactile.stop - tactile.start == record["keep"].numel() // 3  # every tactile token is still a key
     assert (record["weights"][0][..., tactile] > 0).all()  # (B, Lq, Lk) readout weights
 
@@ -527,7 +527,7 @@ def test_caat_readout_uses_contact_gammas_and_gradients_reach_caat():
     weights = record["weights"][0]
     layout = record["layout"]
     # Each group's readout weights sum to its gamma (nothing fully masked here).
-    tactile = weights[..., layout.group_slice(2)].sum(-1)
+    tactile = weights[..., layout.group_slice(ModalityGroup.TACTILE)].sum(-1)
     torch.testing.assert_close(tactile, gamma_tau[:, None].expand_as(tactile), rtol=0, atol=1e-5)
     caat = policy.diffusion.caat
     assert caat.proj.weight.grad is not None and caat.contact_detector is not None

@@ -22,7 +22,7 @@ from caat_pi0_test_utils import (  # noqa: E402
 from caat_test_utils import TACTILE_KEYS, lerobot_train  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401
-from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key  # noqa: E402
+from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, ModalityGroup, reference_key  # noqa: E402
 from lerobot_caat.policies.caat_pi0.modeling_caat_pi0 import CAATPI0Policy  # noqa: E402
 from lerobot_caat.policies.caat_pi0.processor_caat_pi0 import make_caat_pi0_pre_post_processors  # noqa: E402
 
@@ -259,7 +259,7 @@ def test_masked_tactile_tokens_are_keys_only_in_the_zero_form(tokenizer, form):
                 )
             else:
                 policy.model.sample_actions(images, img_masks, lang, lang_mask, state)
-        tactile = record["key_groups"] == 1
+        tactile = record["key_groups"] == ModalityGroup.TACTILE
         keep = record["keep"]
         assert 0 < keep.float().mean() < 1
         for weights in record["weights"]:  # (B, Lq, Lk) per expert layer

@@ -1,5 +1,7 @@
 """Names shared by the CAAT processor step and the policies."""
 
+from enum import IntEnum
+
 FUSION_MODES = ("caat", "concat", "gate")
 SCALING_MODES = ("numerical", "binary", "learnable")
 REFERENCE_MODES = ("first_frame", "key", "image")
@@ -14,8 +16,18 @@ REFERENCE_SUFFIX = ".reference"
 # Without it (processors loaded from a stock checkpoint) the policy applies the same transform itself.
 TACTILE_PREPARED_KEY = "observation.caat_tactile_prepared"
 
-# Modality groups of the partitioned readout, in the order their gammas are stacked.
-GROUP_PROPRIO, GROUP_CAMERA, GROUP_TACTILE = 0, 1, 2
+
+class ModalityGroup(IntEnum):
+    """Key groups of the partitioned readout: the paper's v, tau and Upsilon, plus the action tokens.
+
+    The one vocabulary of core, backbones and tests. A value is also the group's column in per-group
+    tensors (e.g. caat_pi0's (B, 4) readout scales).
+    """
+
+    CAMERA = 0  # camera tokens, weighted gamma_v(z)
+    TACTILE = 1  # masked tactile tokens, weighted gamma_tau(z)
+    PROPRIO = 2  # conditioning Upsilon, weight 1: state tokens (and diffusion's time, pi0's language tokens)
+    ACTIONS = 3  # the action tokens themselves, weight 1 (caat_pi0's expert sees its own action tokens)
 
 
 def reference_key(tactile_key: str) -> str:

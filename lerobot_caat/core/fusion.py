@@ -13,13 +13,14 @@ reuse it across many queries.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
-from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE
+from lerobot_caat.core.constants import ModalityGroup
 
 
 def _logit(p: float) -> float:
@@ -71,14 +72,10 @@ class ModalityGate(nn.Module):
 class ModalityLayout:
     """Where each modality group sits in a key sequence: contiguous [start, stop) ranges.
 
-    ``groups`` lists (group id, start, stop) with group ids from :mod:`.constants`.
+    ``groups`` lists (group, start, stop) with groups from :class:`~.constants.ModalityGroup`.
     """
 
     groups: list[tuple[int, int, int]]
-
-    @property
-    def length(self) -> int:
-        return max(stop for _, _, stop in self.groups)
 
     def group_slice(self, group: int) -> slice:
         """Key range of ``group``."""
@@ -88,11 +85,19 @@ class ModalityLayout:
         raise KeyError(f"modality group {group} is not in this layout {self.groups}.")
 
 
-def group_scales(layout: ModalityLayout, gamma_v: Tensor, gamma_tau: Tensor) -> list[Tensor]:
-    """Per-group scale (B,) in layout order: proprio 1, camera gamma_v, tactile gamma_tau."""
+def scales_for(groups: Sequence[ModalityGroup], gamma_v: Tensor, gamma_tau: Tensor) -> list[Tensor]:
+    """The one place z's gammas become per-group readout weights: (B,) per group, in ``groups`` order.
+
+    Camera gamma_v, tactile gamma_tau, proprio / conditioning and action tokens 1.
+    """
     ones = torch.ones_like(gamma_v)
-    by_group = {GROUP_PROPRIO: ones, GROUP_CAMERA: gamma_v, GROUP_TACTILE: gamma_tau}
-    return [by_group[g] for g, _, _ in layout.groups]
+    by_group = {ModalityGroup.CAMERA: gamma_v, ModalityGroup.TACTILE: gamma_tau.to(gamma_v)}
+    return [by_group.get(g, ones) for g in groups]
+
+
+def group_scales(layout: ModalityLayout, gamma_v: Tensor, gamma_tau: Tensor) -> list[Tensor]:
+    """:func:`scales_for` the groups of ``layout``, in layout order."""
+    return scales_for([g for g, _, _ in layout.groups], gamma_v, gamma_tau)
 
 
 def attention_projections(attn: nn.MultiheadAttention, x: Tensor, parts: str) -> list[Tensor]:

@@ -26,7 +26,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from torch import Tensor, nn
 
-from lerobot_caat.core.constants import GROUP_CAMERA, GROUP_PROPRIO, GROUP_TACTILE
+from lerobot_caat.core.constants import ModalityGroup
 from lerobot_caat.core.fusion import ModalityLayout, group_scales, partitioned_attention
 from lerobot_caat.core.policy_mixin import CAATPolicyMixin, TactileInputs
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens
@@ -87,7 +87,7 @@ class CAATACTDecoderLayer(ACTDecoderLayer):
                 readout.scales,
                 key_padding_mask=readout.key_padding_mask,
                 need_weights=record,
-                masked_groups=(GROUP_TACTILE,),
+                masked_groups=(ModalityGroup.TACTILE,),
             )
         else:
             mask = None if readout is None else readout.key_padding_mask
@@ -191,9 +191,9 @@ class CAATACT(ACT):
         n_cam = cams.shape[0]
         layout = ModalityLayout(
             [
-                (GROUP_PROPRIO, 0, n_proprio),
-                (GROUP_CAMERA, n_proprio, n_proprio + n_cam),
-                (GROUP_TACTILE, n_proprio + n_cam, encoder_in.shape[0]),
+                (ModalityGroup.PROPRIO, 0, n_proprio),
+                (ModalityGroup.CAMERA, n_proprio, n_proprio + n_cam),
+                (ModalityGroup.TACTILE, n_proprio + n_cam, encoder_in.shape[0]),
             ]
         )
         key_padding_mask = None

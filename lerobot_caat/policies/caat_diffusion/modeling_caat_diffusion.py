@@ -50,17 +50,15 @@ from lerobot.utils.import_utils import require_package
 from torch import Tensor, nn
 
 from lerobot_caat.core.constants import (
-    GROUP_CAMERA,
-    GROUP_PROPRIO,
-    GROUP_TACTILE,
     TACTILE_PREPARED_KEY,
+    ModalityGroup,
     reference_key,
 )
 from lerobot_caat.core.fusion import (
     ModalityLayout,
     attention_projections,
-    group_scales,
     projected_attention,
+    scales_for,
 )
 from lerobot_caat.core.policy_mixin import CAATPolicyMixin, TactileInputs
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens, sincos_2d
@@ -236,7 +234,7 @@ class ReadoutBlock(FeedForwardBlock):
             scales,
             key_padding_mask,
             need_weights,
-            masked_groups=(GROUP_TACTILE,),  # only tactile keys are ever masked
+            masked_groups=(ModalityGroup.TACTILE,),  # only tactile keys are ever masked
         )
         return self.residual(actions, out), weights
 
@@ -308,9 +306,9 @@ class TransformerDenoiser(nn.Module):
         values = torch.cat([memory_v[:, :, :n_prop], time_v, memory_v[:, :, n_prop:]], dim=2)
         n_keys = keys.shape[2]
         groups = [
-            (GROUP_PROPRIO, 0, n_prop + 1),
-            (GROUP_CAMERA, n_prop + 1, n_prop + 1 + n_cam),
-            (GROUP_TACTILE, n_prop + 1 + n_cam, n_keys),
+            (ModalityGroup.PROPRIO, 0, n_prop + 1),
+            (ModalityGroup.CAMERA, n_prop + 1, n_prop + 1 + n_cam),
+            (ModalityGroup.TACTILE, n_prop + 1 + n_cam, n_keys),
         ]
         # An empty group (no camera, or no tactile token kept after dropping) reads nothing: leave it out.
         present = [i for i, (_, start, stop) in enumerate(groups) if stop > start]
@@ -457,8 +455,9 @@ class CAATDiffusionModel(DiffusionModel):
                 # z of the current (last) observation step switches the gammas.
                 contact = tokens.contact.reshape(batch_size, n_obs)[:, -1]
                 gamma_v, gamma_tau = self.caat.scaling(contact)
-                layout = ModalityLayout([(GROUP_PROPRIO, 0, 1), (GROUP_CAMERA, 1, 2), (GROUP_TACTILE, 2, 3)])
-                scales = group_scales(layout, gamma_v, gamma_tau)
+                # In the readout's group order (see TransformerDenoiser.forward).
+                groups = (ModalityGroup.PROPRIO, ModalityGroup.CAMERA, ModalityGroup.TACTILE)
+                scales = scales_for(groups, gamma_v, gamma_tau)
         record = batch.get(CAAT_RECORD)
         if record is not None and self.tactile_tokens is not None:
             t = self.tactile_tokens

@@ -49,6 +49,8 @@ from transformers import AttentionInterface
 from transformers.models.gemma import modeling_gemma
 from transformers.models.gemma.modeling_gemma import repeat_kv
 
+from lerobot_caat.core.constants import ModalityGroup
+from lerobot_caat.core.fusion import scales_for
 from lerobot_caat.core.grouped_softmax import group_indices, grouped_softmax
 from lerobot_caat.core.policy_mixin import CAAT_MODULE_NAME, CAATPolicyMixin, TactileInputs
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens
@@ -57,8 +59,7 @@ from lerobot_caat.policies.caat_pi0.configuration_caat_pi0 import TINY_GEMMA_VAR
 logger = logging.getLogger(__name__)
 
 # Key groups of the expert readout, in the column order of `ExpertReadout.scales`.
-KEY_CAMERA, KEY_TACTILE, KEY_LANGUAGE_STATE, KEY_ACTIONS = 0, 1, 2, 3
-KEY_GROUP_NAMES = ("camera", "tactile", "language+state", "actions")
+KEY_GROUP_NAMES = ("camera", "tactile", "language+state", "actions")  # by ModalityGroup value
 # Name under which the expert's KV-cached attention is registered with transformers.
 CAAT_ATTENTION = "caat_pi0"
 
@@ -356,7 +357,13 @@ class CAATPI0Pytorch(PI0Pytorch):
         """Key groups ``[camera | language | tactile | state | actions]`` and the per-group weights."""
         device = prefix.embs.device
         sizes = [prefix.n_camera, prefix.n_language, prefix.n_tactile, 1, self.config.chunk_size]
-        groups = [KEY_CAMERA, KEY_LANGUAGE_STATE, KEY_TACTILE, KEY_LANGUAGE_STATE, KEY_ACTIONS]
+        groups = [
+            ModalityGroup.CAMERA,
+            ModalityGroup.PROPRIO,
+            ModalityGroup.TACTILE,
+            ModalityGroup.PROPRIO,
+            ModalityGroup.ACTIONS,
+        ]
         key_groups = torch.repeat_interleave(torch.tensor(groups), torch.tensor(sizes))  # CPU: no device sync
         bsize = prefix.embs.shape[0]
         ones = torch.ones(bsize, device=device)
@@ -368,9 +375,9 @@ class CAATPI0Pytorch(PI0Pytorch):
         readout = ExpertReadout(
             fusion=self.config.fusion,
             key_groups=key_groups.to(device),
-            groups=[index.to(device) for index in group_indices(key_groups, len(KEY_GROUP_NAMES))],
-            tactile_keys=(key_groups == KEY_TACTILE).to(device),
-            scales=torch.stack([gamma_v.to(ones), gamma_tau.to(ones), ones, ones], dim=1),
+            groups=[index.to(device) for index in group_indices(key_groups, len(ModalityGroup))],
+            tactile_keys=(key_groups == ModalityGroup.TACTILE).to(device),
+            scales=torch.stack(scales_for(list(ModalityGroup), gamma_v.to(ones), gamma_tau), dim=1),
             blend=self.caat.readout_blend.weight,
         )
         if self.caat_record is not None:
