@@ -180,26 +180,24 @@ def main() -> None:
         model = policy.diffusion
         policy.eval()
         policy.config.inference_scheduler_type, policy.config.num_inference_steps = scheduler, steps
-        with torch.no_grad():
-            ctx = model._prepare_global_conditioning(policy._gather(queued_batch())[0])
+        with torch.no_grad(), policy.tactile_handoff(batch := queued_batch()):
+            ctx = model._prepare_global_conditioning(batch)
             sync(device)
             start = time.perf_counter()
             with model._inference_scheduler():
                 model.conditional_sample(1, global_cond=ctx)
             sync(device)
-        model.tactile_tokens = None
         return time.perf_counter() - start
 
     # One denoising step alone (cached observation keys/values), and the camera encoder alone, at batch 1:
     # the per-step cost of the readout and the largest part of the once-per-chunk work.
     stacked = queued_batch()
-    with torch.no_grad():
-        step_ctx = policy.diffusion._prepare_global_conditioning(policy._gather(stacked)[0])
+    with torch.no_grad(), policy.tactile_handoff(stacked):
+        step_ctx = policy.diffusion._prepare_global_conditioning(stacked)
         caat_scales = step_ctx.scales
         step_sample = torch.randn(1, 10, args.action_dim, device=device)
         step_time = torch.tensor([50], device=device)
         policy.diffusion.denoiser(step_sample, step_time, step_ctx)  # fills the prefix cache
-    policy.diffusion.tactile_tokens = None
     camera_frames = stacked["observation.images"].flatten(0, 2)  # (n_obs * cameras, C, H, W)
 
     def denoising_step(fusion: str, repeats: int = 20) -> float:

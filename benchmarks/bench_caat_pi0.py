@@ -108,7 +108,7 @@ def check(stock, policy, args, cam: int, tac: int, cams: int) -> None:
     """Joint == cached and warm start == stock, printed as max abs differences."""
     batch = make_batch(2, cam, tac, cams, policy.config, args.device)
     stock.eval(), policy.eval()
-    policy._set_caat_inputs(batch)
+    policy.hand_tactile_inputs(batch)
     images, img_masks = policy._preprocess_images(batch)
     lang, lang_mask = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
     state = policy.prepare_state(batch)
@@ -120,7 +120,7 @@ def check(stock, policy, args, cam: int, tac: int, cams: int) -> None:
     model = policy.model
     with torch.no_grad():
         caat_actions = model.sample_actions(images, img_masks, lang, lang_mask, state, noise=noise)
-        keep = model.tactile_tokens.keep.float().mean().item()
+        keep = model.caat_handoff.tokens.keep.float().mean().item()
         stock_actions = stock.model.sample_actions(images, img_masks, lang, lang_mask, state, noise=noise)
         caat_loss = model.forward(images, img_masks, lang, lang_mask, state, actions, noise, time_)
         stock_loss = stock.model.forward(images, img_masks, lang, lang_mask, state, actions, noise, time_)

@@ -485,7 +485,8 @@ def test_observation_states_do_not_depend_on_noisy_actions():
     torch.manual_seed(0)
     policy = CAATDiffusionPolicy(tiny_config(num_train_timesteps=8)).eval()
     batch = {k: v for k, v in model_batch(2).items() if not k.startswith("action")}
-    inputs_batch, _ = policy._gather(batch)
+    policy.hand_tactile_inputs(batch)
+    inputs_batch = dict(batch)
     inputs_batch["observation.images"] = torch.stack([inputs_batch[CAMERA]], dim=-4)
     ctx = policy.diffusion._prepare_global_conditioning(inputs_batch)
     denoiser = policy.diffusion.denoiser

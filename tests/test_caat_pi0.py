@@ -70,7 +70,7 @@ def prepared(config, batch_size: int = 2, seed: int = 0, with_reference: bool = 
 
 
 def model_inputs(policy, batch):
-    policy._set_caat_inputs(batch)
+    policy.hand_tactile_inputs(batch)
     images, img_masks = policy._preprocess_images(batch)
     return images, img_masks, batch[LANG_TOKENS], batch[LANG_MASK], policy.prepare_state(batch)
 
@@ -193,7 +193,7 @@ def test_stock_pi0_checkpoint_warm_starts_identically(tokenizer, tmp_path, caplo
     images, img_masks, lang, lang_mask, state = model_inputs(policy, batch)
     noise, time, actions = torch.randn(2, 4, 8), torch.tensor([0.3, 0.9]), torch.randn(2, 4, 8)
     caat_actions = policy.model.sample_actions(images, img_masks, lang, lang_mask, state, noise=noise)
-    tokens = policy.model.tactile_tokens
+    tokens = policy.model.caat_handoff.tokens
     assert 0 < tokens.keep.float().mean() < 1 and tokens.contact.any()  # tactile present, partly masked
     stock_actions = stock.model.sample_actions(images, img_masks, lang, lang_mask, state, noise=noise)
     assert torch.equal(caat_actions, stock_actions)

@@ -44,8 +44,47 @@ class TactileInputs:
     from_episode: bool = False
 
 
+@dataclass
+class CAATHandoff:
+    """What a CAAT policy hands its model for one call, and what the model hands back.
+
+    LeRobot's model call signatures carry no tactile inputs, so the policy puts them here (the model's
+    attribute ``caat_handoff``) for the duration of one call (:meth:`CAATPolicyMixin.tactile_handoff`).
+    """
+
+    # Set by the policy: this call's tactile frames, references and labels.
+    inputs: TactileInputs | None = None
+    # Set by the policy under `capture_attention()`: the record the model fills, else None.
+    record: dict | None = None
+    # Set by the model: the tactile tokens it computed (for the contact loss and the metrics).
+    tokens: TactileTokens | None = None
+
+    def require_inputs(self) -> TactileInputs:
+        if self.inputs is None:
+            raise RuntimeError(
+                "the CAAT model was called without tactile inputs: call it through its policy "
+                "(`forward` / `predict_action_chunk`), which hands them over with `tactile_handoff`."
+            )
+        return self.inputs
+
+    def clear(self) -> None:
+        self.inputs = self.record = self.tokens = None
+
+
+def record_tactile_state(record: dict, tokens: TactileTokens, **extra) -> None:
+    """Write what every backbone records about touch (masks, similarities, contact) plus ``extra``."""
+    record.update(
+        keep=tokens.keep.detach(),
+        similarity=tokens.similarity.detach(),
+        contact=tokens.contact.detach(),
+        contact_prob=torch.sigmoid(tokens.contact_logits).detach(),
+        **extra,
+    )
+
+
 class CAATPolicyMixin:
-    """Mixed in front of a LeRobot policy class whose model owns a ``caat`` :class:`CAATModule`."""
+    """Mixed in front of a LeRobot policy class whose model owns a ``caat`` :class:`CAATModule` and a
+    :class:`CAATHandoff` (attribute ``caat_handoff``)."""
 
     def _init_caat_state(self) -> None:
         self._episode_reference = EpisodeReference()
@@ -181,9 +220,44 @@ class CAATPolicyMixin:
             reference = reference.unsqueeze(1)
         return reference.expand_as(tactile)
 
+    def adapt_tactile_inputs(self, inputs: TactileInputs) -> TactileInputs:
+        """Backbone hook between gathering and the model call (default: unchanged)."""
+        return inputs
+
+    @contextlib.contextmanager
+    def tactile_handoff(self, batch: dict[str, Tensor]) -> Iterator[CAATHandoff]:
+        """Gather the batch's tactile inputs, hand them to the model for the calls inside, always clear.
+
+        Read ``handoff.tokens`` (set by the model) inside the block; the handoff is empty afterwards, also
+        when the model raised.
+        """
+        handoff = self.hand_tactile_inputs(batch)
+        try:
+            yield handoff
+        finally:
+            handoff.clear()
+
+    def hand_tactile_inputs(self, batch: dict[str, Tensor]) -> CAATHandoff:
+        """The first half of :meth:`tactile_handoff` (the inputs stay until ``handoff.clear()``), for
+        callers that drive the model's own methods directly, such as tests and benchmarks."""
+        handoff: CAATHandoff = self.model.caat_handoff
+        handoff.inputs = self.adapt_tactile_inputs(self.gather_tactile(batch))
+        handoff.record = self.last_attention if self.record_attention else None
+        return handoff
+
     # ------------------------------------------------------------------------------------------
     # Loss and logging
     # ------------------------------------------------------------------------------------------
+    def add_contact_loss(
+        self, loss: Tensor, metrics: dict, tokens: TactileTokens, labels: Tensor | None
+    ) -> Tensor:
+        """``loss`` plus the weighted contact BCE (when labels are present); the metrics go into ``metrics``."""
+        contact_loss, contact_metrics = self.contact_loss(tokens, labels)
+        metrics.update(contact_metrics)
+        if contact_loss is not None and self.config.contact_loss_weight > 0:
+            loss = loss + self.config.contact_loss_weight * contact_loss
+        return loss
+
     def contact_loss(self, tokens: TactileTokens, labels: Tensor | None) -> tuple[Tensor | None, dict]:
         """BCE contact loss (when labels are present) and metrics for the training log."""
         metrics = {

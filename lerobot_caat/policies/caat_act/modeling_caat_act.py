@@ -28,13 +28,9 @@ from torch import Tensor, nn
 
 from lerobot_caat.core.constants import ModalityGroup
 from lerobot_caat.core.fusion import ModalityLayout, group_scales, partitioned_attention
-from lerobot_caat.core.policy_mixin import CAATPolicyMixin, TactileInputs
-from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens
+from lerobot_caat.core.policy_mixin import CAATHandoff, CAATPolicyMixin, record_tactile_state
+from lerobot_caat.core.tactile_tokenizer import CAATModule
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
-
-# Private batch keys through which the policy hands CAAT inputs to the model.
-CAAT_INPUTS = "caat.inputs"
-CAAT_RECORD = "caat.record"
 
 
 @dataclass
@@ -136,7 +132,7 @@ class CAATACT(ACT):
 
     def __init__(self, config: CAATACTConfig):
         super().__init__(config)
-        self.tactile_tokens: TactileTokens | None = None
+        self.caat_handoff = CAATHandoff()
         if config.has_tactile:
             self.decoder = CAATACTDecoder(config)
             for p in self.decoder.parameters():
@@ -147,7 +143,7 @@ class CAATACT(ACT):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, tuple[Tensor, Tensor] | tuple[None, None]]:
         if not self.config.has_tactile:
             return super().forward(batch)
-        inputs: TactileInputs = batch[CAAT_INPUTS]
+        inputs = self.caat_handoff.require_inputs()
         mu, log_sigma_x2, latent_sample = self._latent(batch)
         batch_size = latent_sample.shape[0]
 
@@ -173,7 +169,7 @@ class CAATACT(ACT):
 
         # Tactile group: masked tokens (exactly zero where masked) with grid + sensor positions.
         tokens = self.caat.tokenize(inputs.tactile, inputs.reference, contact_labels=inputs.labels)
-        self.tactile_tokens = tokens
+        self.caat_handoff.tokens = tokens
         tactile = tokens.tokens.transpose(0, 1)
         if self.config.fusion == "gate":
             alpha, one_minus_alpha = self.caat.gate()
@@ -206,7 +202,7 @@ class CAATACT(ACT):
         if self.config.fusion == "caat":
             gamma_v, gamma_tau = self.caat.scaling(tokens.contact)
             readout.scales = group_scales(layout, gamma_v, gamma_tau)
-        record = batch.get(CAAT_RECORD)
+        record = self.caat_handoff.record
         if record is not None:
             readout.weights = []
         decoder_in = torch.zeros(
@@ -222,13 +218,11 @@ class CAATACT(ACT):
             readout=readout,
         )
         if record is not None:
-            record.update(
+            record_tactile_state(
+                record,
+                tokens,
                 weights=readout.weights,
                 layout=layout,
-                keep=tokens.keep.detach(),
-                similarity=tokens.similarity.detach(),
-                contact=tokens.contact.detach(),
-                contact_prob=torch.sigmoid(tokens.contact_logits).detach(),
                 gammas=None if readout.scales is None else [s.detach() for s in readout.scales],
             )
         actions = self.action_head(decoder_out.transpose(0, 1))
@@ -288,31 +282,17 @@ class CAATACTPolicy(CAATPolicyMixin, ACTPolicy):
         super().reset()
         self.reset_tactile_reference()
 
-    def _with_caat_inputs(self, batch: dict[str, Tensor]) -> tuple[dict, TactileInputs]:
-        batch = dict(batch)
-        inputs = self.gather_tactile(batch)
-        batch[CAAT_INPUTS] = inputs
-        if self.record_attention:
-            batch[CAAT_RECORD] = self.last_attention
-        return batch, inputs
-
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor]) -> Tensor:
         if not self.config.has_tactile:
             return super().predict_action_chunk(batch)
-        batch, _ = self._with_caat_inputs(batch)
-        actions = super().predict_action_chunk(batch)
-        self.model.tactile_tokens = None
-        return actions
+        with self.tactile_handoff(batch):
+            return super().predict_action_chunk(batch)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         if not self.config.has_tactile:
             return super().forward(batch)
-        batch, inputs = self._with_caat_inputs(batch)
-        loss, loss_dict = super().forward(batch)
-        tokens, self.model.tactile_tokens = self.model.tactile_tokens, None
-        contact_loss, metrics = self.contact_loss(tokens, inputs.labels)
-        loss_dict.update(metrics)
-        if contact_loss is not None and self.config.contact_loss_weight > 0:
-            loss = loss + self.config.contact_loss_weight * contact_loss
+        with self.tactile_handoff(batch) as handoff:
+            loss, loss_dict = super().forward(batch)
+            loss = self.add_contact_loss(loss, loss_dict, handoff.tokens, handoff.inputs.labels)
         return loss, loss_dict

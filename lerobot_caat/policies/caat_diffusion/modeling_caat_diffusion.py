@@ -60,13 +60,9 @@ from lerobot_caat.core.fusion import (
     projected_attention,
     scales_for,
 )
-from lerobot_caat.core.policy_mixin import CAATPolicyMixin, TactileInputs
+from lerobot_caat.core.policy_mixin import CAATHandoff, CAATPolicyMixin, TactileInputs, record_tactile_state
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens, sincos_2d
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig
-
-# Private batch keys through which the policy hands CAAT inputs to the model.
-CAAT_INPUTS = "caat.inputs"
-CAAT_RECORD = "caat.record"
 
 
 @dataclass
@@ -351,7 +347,7 @@ class CAATDiffusionModel(DiffusionModel):
             self.camera_embed = nn.Embedding(num_cameras, dim)
         self.obs_step_embed = nn.Embedding(n_obs, dim)
         self.denoiser = TransformerDenoiser(config)
-        self.tactile_tokens: TactileTokens | None = None
+        self.caat_handoff = CAATHandoff()
         if config.has_tactile:
             self.caat = CAATModule(config, dim)
         self.noise_scheduler = _make_noise_scheduler(config.noise_scheduler_type, **self._scheduler_kwargs())
@@ -433,7 +429,7 @@ class CAATDiffusionModel(DiffusionModel):
         # Tactile group: masked tactile tokens per sensor and observation step.
         tactile, key_padding_mask, scales = proprio[:, :0], None, None
         if config.has_tactile:
-            tokens = self._tactile_tokens(batch[CAAT_INPUTS], batch_size, n_obs)
+            tokens = self._tactile_tokens(self.caat_handoff.require_inputs(), batch_size, n_obs)
             tactile = tokens.tokens.reshape(batch_size, -1, config.dim_model)
             positions = tokens.pos.unsqueeze(0) + step.unsqueeze(1)  # (T, S*N, D)
             tactile = tactile + positions.reshape(1, -1, config.dim_model).to(tactile.dtype)
@@ -458,16 +454,10 @@ class CAATDiffusionModel(DiffusionModel):
                 # In the readout's group order (see TransformerDenoiser.forward).
                 groups = (ModalityGroup.PROPRIO, ModalityGroup.CAMERA, ModalityGroup.TACTILE)
                 scales = scales_for(groups, gamma_v, gamma_tau)
-        record = batch.get(CAAT_RECORD)
-        if record is not None and self.tactile_tokens is not None:
-            t = self.tactile_tokens
-            record.update(
-                keep=t.keep.detach(),
-                similarity=t.similarity.detach(),
-                contact=t.contact.detach(),
-                contact_prob=torch.sigmoid(t.contact_logits).detach(),
-                gammas=None if scales is None else [s.detach() for s in scales],
-            )
+        record = self.caat_handoff.record
+        if record is not None and self.caat_handoff.tokens is not None:
+            gammas = None if scales is None else [s.detach() for s in scales]
+            record_tactile_state(record, self.caat_handoff.tokens, gammas=gammas)
         return ObservationContext(
             tokens=torch.cat([proprio, cameras, tactile], dim=1),
             n_proprio=proprio.shape[1],
@@ -499,7 +489,7 @@ class CAATDiffusionModel(DiffusionModel):
         tokens = self.caat.tokenize(
             tactile.flatten(0, 1), reference.flatten(0, 1), reference_features, labels
         )
-        self.tactile_tokens = tokens
+        self.caat_handoff.tokens = tokens
         return tokens
 
 
@@ -538,17 +528,12 @@ class CAATDiffusionPolicy(CAATPolicyMixin, DiffusionPolicy):
             self._queues[key] = deque(maxlen=self.config.n_obs_steps)
         self.reset_tactile_reference()
 
-    def _gather(self, batch: dict[str, Tensor]) -> tuple[dict, TactileInputs]:
-        batch = dict(batch)
-        inputs = self.gather_tactile(batch)
+    def adapt_tactile_inputs(self, inputs: TactileInputs) -> TactileInputs:
         if inputs.from_episode and inputs.tactile.ndim == 6:
             # The capture after reset() holds the queue's first fill (copies of the first observation);
             # its oldest step is the episode's first frame: every observation step uses it.
             inputs.reference = inputs.reference[:, :1].expand_as(inputs.tactile)
-        batch[CAAT_INPUTS] = inputs
-        if self.record_attention:
-            batch[CAAT_RECORD] = self.last_attention
-        return batch, inputs
+        return inputs
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
@@ -569,10 +554,8 @@ class CAATDiffusionPolicy(CAATPolicyMixin, DiffusionPolicy):
                     batch[key] = batch[key].unsqueeze(1)
             if self.config.image_features:
                 batch[OBS_IMAGES] = torch.stack([batch[k] for k in self.config.image_features], dim=-4)
-        batch, _ = self._gather(batch)
-        actions = self.diffusion.generate_actions(batch, noise=noise)
-        self.diffusion.tactile_tokens = None
-        return actions
+        with self.tactile_handoff(batch):
+            return self.diffusion.generate_actions(batch, noise=noise)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Diffusion loss (stock ``compute_loss``) plus the weighted contact BCE; metrics for the log."""
@@ -586,16 +569,13 @@ class CAATDiffusionPolicy(CAATPolicyMixin, DiffusionPolicy):
             for key in self.config.tactile_sensor_keys:
                 if batch[key].ndim == 4:
                     batch[key] = batch[key].unsqueeze(1)
-        batch, inputs = self._gather(batch)
-        loss, _ = super().forward(batch)
-        tokens, self.diffusion.tactile_tokens = self.diffusion.tactile_tokens, None
-        labels = inputs.labels
+        with self.tactile_handoff(batch) as handoff:
+            loss, _ = super().forward(batch)
+            tokens, labels = handoff.tokens, handoff.inputs.labels
         if labels is not None:
             labels = labels.reshape(tokens.contact_logits.shape[0], -1)
-        contact_loss, metrics = self.contact_loss(tokens, labels)
-        metrics["diffusion_loss"] = loss.item()
-        if contact_loss is not None and self.config.contact_loss_weight > 0:
-            loss = loss + self.config.contact_loss_weight * contact_loss
+        metrics = {"diffusion_loss": loss.item()}
+        loss = self.add_contact_loss(loss, metrics, tokens, labels)
         return loss, metrics
 
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:

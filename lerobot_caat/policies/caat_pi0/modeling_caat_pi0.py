@@ -52,7 +52,13 @@ from transformers.models.gemma.modeling_gemma import repeat_kv
 from lerobot_caat.core.constants import ModalityGroup
 from lerobot_caat.core.fusion import scales_for
 from lerobot_caat.core.grouped_softmax import group_indices, grouped_softmax
-from lerobot_caat.core.policy_mixin import CAAT_MODULE_NAME, CAATPolicyMixin, TactileInputs
+from lerobot_caat.core.policy_mixin import (
+    CAAT_MODULE_NAME,
+    CAATHandoff,
+    CAATPolicyMixin,
+    TactileInputs,
+    record_tactile_state,
+)
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens
 from lerobot_caat.policies.caat_pi0.configuration_caat_pi0 import TINY_GEMMA_VARIANTS, CAATPI0Config
 
@@ -308,10 +314,7 @@ class CAATPI0Pytorch(PI0Pytorch):
     def __init__(self, config: CAATPI0Config, rtc_processor=None):
         with pi0_model_sizes(config):
             super().__init__(config, rtc_processor=rtc_processor)
-        # Set by the policy before each call (the stock call signatures carry no tactile inputs).
-        self.caat_inputs: TactileInputs | None = None
-        self.caat_record: dict | None = None
-        self.tactile_tokens: TactileTokens | None = None
+        self.caat_handoff = CAATHandoff()
         if config.has_tactile:
             vlm = self.paligemma_with_expert.paligemma.config.text_config
             self.caat = CAATModule(config, vlm.hidden_size)
@@ -321,18 +324,14 @@ class CAATPI0Pytorch(PI0Pytorch):
     def embed_caat_prefix(self, images, img_masks, lang_tokens, lang_masks) -> CAATPrefix:
         """pi0's prefix plus the tactile block (tokens attend to everything before them, not vice versa)."""
         embs, pad_masks, att_masks = self.embed_prefix(images, img_masks, lang_tokens, lang_masks)
-        inputs = self.caat_inputs
-        if inputs is None:
-            raise RuntimeError(
-                "caat_pi0's model needs `caat_inputs` (set by CAATPI0Policy) when tactile is used."
-            )
+        inputs = self.caat_handoff.require_inputs()
         if inputs.tactile.ndim != 5:
             raise ValueError(
                 f"caat_pi0 takes one tactile frame per sensor, (B, S, C, H, W); got {tuple(inputs.tactile.shape)} "
                 "(pi0 has no observation history: n_obs_steps must be 1)."
             )
         tokens = self.caat.tokenize(inputs.tactile, inputs.reference, contact_labels=inputs.labels)
-        self.tactile_tokens = tokens
+        self.caat_handoff.tokens = tokens
         bsize, n_tactile = tokens.keep.shape
         positions = torch.cumsum(pad_masks, dim=1) - 1
         offsets = pad_masks.sum(dim=1)
@@ -380,22 +379,20 @@ class CAATPI0Pytorch(PI0Pytorch):
             scales=torch.stack(scales_for(list(ModalityGroup), gamma_v.to(ones), gamma_tau), dim=1),
             blend=self.caat.readout_blend.weight,
         )
-        if self.caat_record is not None:
+        if self.caat_handoff.record is not None:
             readout.weights = []
         return readout
 
     def _record(self, prefix: CAATPrefix, readout: ExpertReadout) -> None:
-        if self.caat_record is None:
+        record = self.caat_handoff.record
+        if record is None:
             return
-        tokens = prefix.tokens
-        self.caat_record.update(
+        record_tactile_state(
+            record,
+            prefix.tokens,
             weights=readout.weights,
             key_groups=readout.key_groups,
             key_group_names=KEY_GROUP_NAMES,
-            keep=tokens.keep.detach(),
-            similarity=tokens.similarity.detach(),
-            contact=tokens.contact.detach(),
-            contact_prob=torch.sigmoid(tokens.contact_logits).detach(),
             gammas=readout.scales.detach(),
             blend=readout.blend.detach(),
         )
@@ -562,8 +559,7 @@ class CAATPI0Policy(CAATPolicyMixin, PI0Policy):
         self.reset_tactile_reference()
 
     # --- inputs -------------------------------------------------------------------------------
-    def _set_caat_inputs(self, batch: dict[str, Tensor]) -> TactileInputs:
-        inputs = self.gather_tactile(batch)
+    def adapt_tactile_inputs(self, inputs: TactileInputs) -> TactileInputs:
         size = tuple(self.config.tactile_image_size)
         if tuple(inputs.tactile.shape[-2:]) != size:
             raise ValueError(
@@ -571,40 +567,26 @@ class CAATPI0Policy(CAATPolicyMixin, PI0Policy):
                 "not go through the `caat_tactile_processor` step. Use caat_pi0's preprocessor "
                 "(a stock pi0 checkpoint's saved preprocessor lacks that step; see docs/caat_pi0.md)."
             )
-        self.model.caat_inputs = inputs
-        self.model.caat_record = self.last_attention if self.record_attention else None
         return inputs
-
-    def _clear_caat_inputs(self) -> TactileTokens:
-        tokens = self.model.tactile_tokens
-        self.model.caat_inputs = self.model.tactile_tokens = self.model.caat_record = None
-        return tokens
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         if not self.config.has_tactile:
             return super().predict_action_chunk(batch, **kwargs)
-        self._set_caat_inputs(batch)
-        try:
+        with self.tactile_handoff(batch):
             return super().predict_action_chunk(batch, **kwargs)
-        finally:
-            self._clear_caat_inputs()
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         if not self.config.has_tactile:
             return super().forward(batch, reduction=reduction)
-        inputs = self._set_caat_inputs(batch)
-        try:
+        with self.tactile_handoff(batch) as handoff:
             loss, loss_dict = super().forward(batch, reduction=reduction)
-        finally:
-            tokens = self._clear_caat_inputs()
-        contact_loss, metrics = self.contact_loss(tokens, inputs.labels)
-        loss_dict.update(metrics)
+            tokens, labels = handoff.tokens, handoff.inputs.labels
+        with_contact = self.add_contact_loss(loss, loss_dict, tokens, labels)
         loss_dict["caat_blend"] = self.model.caat.readout_blend.weight.detach().mean().item()
-        if contact_loss is not None and self.config.contact_loss_weight > 0:
-            loss = loss + self.config.contact_loss_weight * contact_loss
-            loss_dict["loss"] = loss.mean().item()
-        return loss, loss_dict
+        if with_contact is not loss:
+            loss_dict["loss"] = with_contact.mean().item()
+        return with_contact, loss_dict
 
     # --- optimisation / PEFT ------------------------------------------------------------------
     def get_optim_params(self) -> dict | list[dict]:
