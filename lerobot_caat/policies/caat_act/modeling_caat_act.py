@@ -58,6 +58,9 @@ class CAATACTDecoderLayer(ACTDecoderLayer):
         encoder_pos_embed: Tensor | None = None,
         readout: Readout | None = None,
     ) -> Tensor:
+        """Copy of LeRobot 0.6.1's ``ACTDecoderLayer.forward`` (lerobot/policies/act/modeling_act.py);
+        changed: the cross-attention follows ``readout`` (per-modality softmaxes scaled by the gammas for
+        fusion="caat", ignored keys, recorded weights). Self-attention and feed-forward are unchanged."""
         skip = x
         if self.pre_norm:
             x = self.norm1(x)
@@ -141,6 +144,9 @@ class CAATACT(ACT):
             self.caat = CAATModule(config, config.dim_model)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, tuple[Tensor, Tensor] | tuple[None, None]]:
+        """Copy of LeRobot 0.6.1's ``ACT.forward`` after the latent (:meth:`_latent`); changed: the encoder
+        input gains the tactile group (masked tokens, grid + sensor positions), the gate scales camera and
+        tactile tokens, and every decoder layer reads the memory through a :class:`Readout`."""
         if not self.config.has_tactile:
             return super().forward(batch)
         inputs = self.caat_handoff.require_inputs()
@@ -229,7 +235,8 @@ class CAATACT(ACT):
         return actions, (mu, log_sigma_x2)
 
     def _latent(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None, Tensor]:
-        """ACT's VAE encoder (training) or the zero latent (inference), unchanged from ``ACT.forward``."""
+        """ACT's VAE encoder (training) or the zero latent (inference): the first part of LeRobot 0.6.1's
+        ``ACT.forward``, copied unchanged."""
         batch_size = batch[OBS_STATE].shape[0] if OBS_STATE in batch else batch[OBS_IMAGES][0].shape[0]
         device = next(iter(self.parameters())).device
         if not (self.config.use_vae and ACTION in batch and self.training):
@@ -267,8 +274,9 @@ class CAATACTPolicy(CAATPolicyMixin, ACTPolicy):
     name = "caat_act"
 
     def __init__(self, config: CAATACTConfig, **kwargs):
-        # ACTPolicy.__init__ hard-codes `ACT(config)`; build CAATACT in its place (same construction order,
-        # so without tactile the parameters equal stock ACT's under the same seed).
+        """Copy of LeRobot 0.6.1's ``ACTPolicy.__init__``, which hard-codes ``ACT(config)``; changed: builds
+        :class:`CAATACT` in its place, in the same construction order (so without tactile the parameters
+        equal stock ACT's under the same seed), plus CAAT's own state."""
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()
         self.config = config

@@ -132,7 +132,11 @@ class CameraTokenEncoder(DiffusionRgbEncoder):
         return self.grid_pos.shape[0]
 
     def forward(self, x: Tensor) -> Tensor:
-        """(B, C, H, W) image in [0, 1] (normalised) -> (B, rows*cols, D) tokens with positions."""
+        """(B, C, H, W) image in [0, 1] (normalised) -> (B, rows*cols, D) tokens with positions.
+
+        Copy of LeRobot 0.6.1's ``DiffusionRgbEncoder.forward``: resize and crop unchanged; changed: the
+        ResNet feature map becomes tokens (1x1 projection + 2-D positions) instead of spatial-softmax
+        keypoints."""
         if self.resize is not None:
             x = self.resize(x)
         if self.do_crop:
@@ -326,8 +330,9 @@ class CAATDiffusionModel(DiffusionModel):
     """``DiffusionModel`` whose conditioning is a set of observation tokens and whose denoiser is a transformer."""
 
     def __init__(self, config: CAATDiffusionConfig):
-        # DiffusionModel.__init__ builds the UNet and flat-vector encoders: build our modules instead, and
-        # the stock noise scheduler exactly as DiffusionModel does.
+        """Copy of LeRobot 0.6.1's ``DiffusionModel.__init__``; changed: token encoders (state, cameras,
+        tactile) and the transformer denoiser in place of the flat-vector encoders and the UNet. The noise
+        scheduler is built exactly as upstream."""
         nn.Module.__init__(self)
         self.config = config
         dim = config.dim_model
@@ -500,7 +505,8 @@ class CAATDiffusionPolicy(CAATPolicyMixin, DiffusionPolicy):
     name = "caat_diffusion"
 
     def __init__(self, config: CAATDiffusionConfig, **kwargs):
-        # DiffusionPolicy.__init__ hard-codes `DiffusionModel(config)`; build CAATDiffusionModel instead.
+        """Copy of LeRobot 0.6.1's ``DiffusionPolicy.__init__``, which hard-codes ``DiffusionModel(config)``;
+        changed: builds :class:`CAATDiffusionModel` in its place, plus CAAT's own state."""
         require_package("diffusers", extra="diffusion")
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()

@@ -224,10 +224,12 @@ def caat_layer_complete(
     readout: ExpertReadout,
     layer_idx: int,
 ):
-    """pi0's ``compute_layer_complete`` (joint prefix + suffix layer) with the expert readout.
+    """One joint prefix + suffix layer with the expert readout.
 
-    Prefix queries use pi0's eager attention; suffix (expert) queries use :func:`expert_readout_weights`.
-    Everything else is an exact copy of LeRobot 0.6.1's function.
+    Copy of LeRobot 0.6.1's ``compute_layer_complete`` (lerobot/policies/pi0/modeling_pi0.py), reformatted
+    (comments dropped, the q/k/v lists built inline). Changed: the attention is computed here instead of by
+    ``modeling_gemma.eager_attention_forward``: prefix queries with the same eager softmax, suffix (expert)
+    queries with :func:`expert_readout_weights`. Norms, projections, residuals and MLPs are unchanged.
     """
     query_states, key_states, value_states, gates = [], [], [], []
     for i, hidden_states in enumerate(inputs_embeds):
@@ -428,7 +430,11 @@ class CAATPI0Pytorch(PI0Pytorch):
         return suffix_out
 
     def joint_velocity(self, images, img_masks, lang_tokens, lang_masks, state, x_t, time) -> Tensor:
-        """v_t of the training path: one joint prefix + suffix pass (pi0's ``forward`` before the loss)."""
+        """v_t of the training path: one joint prefix + suffix pass.
+
+        Copy of LeRobot 0.6.1's ``PI0Pytorch.forward`` (lerobot/policies/pi0/modeling_pi0.py) up to the
+        loss; changed: the prefix gains the tactile block and the layers run :func:`caat_layer_complete`.
+        """
         prefix = self.embed_caat_prefix(images, img_masks, lang_tokens, lang_masks)
         suffix_embs, suffix_pad_masks, suffix_att_masks, _ = self.embed_suffix(state, x_t, time)
         prefix_embs = prefix.embs
@@ -450,6 +456,8 @@ class CAATPI0Pytorch(PI0Pytorch):
         return self.action_out_proj(suffix_out)
 
     def forward(self, images, img_masks, lang_tokens, lang_masks, state, actions, noise, time) -> Tensor:
+        """Flow-matching loss: the rest of LeRobot 0.6.1's ``PI0Pytorch.forward`` (noisy actions, target,
+        per-element MSE) unchanged, around :meth:`joint_velocity`."""
         if not self.config.has_tactile:
             return super().forward(images, img_masks, lang_tokens, lang_masks, state, actions, noise, time)
         time_expanded = time[:, None, None]
@@ -478,7 +486,11 @@ class CAATPI0Pytorch(PI0Pytorch):
     def cached_velocity(
         self, state, prefix: CAATPrefix, past_key_values, x_t, timestep, readout: ExpertReadout
     ) -> Tensor:
-        """One denoising step (pi0's ``denoise_step``) with the expert readout over the cached keys."""
+        """One denoising step with the expert readout over the cached keys.
+
+        Copy of LeRobot 0.6.1's ``PI0Pytorch.denoise_step``; changed: the keys are the cached CAAT prefix
+        (tactile block included) and the expert's attention is :func:`expert_readout_weights`.
+        """
         suffix_embs, suffix_pad_masks, suffix_att_masks, adarms_cond = self.embed_suffix(state, x_t, timestep)
         bsize, suffix_len = suffix_pad_masks.shape
         prefix_len = prefix.pad_masks.shape[1]
@@ -508,6 +520,8 @@ class CAATPI0Pytorch(PI0Pytorch):
     def sample_actions(
         self, images, img_masks, lang_tokens, lang_masks, state, noise=None, num_steps=None, **kwargs
     ) -> Tensor:
+        """Copy of LeRobot 0.6.1's ``PI0Pytorch.sample_actions`` (Euler integration of the velocity);
+        changed: it caches the CAAT prefix (:meth:`cache_prefix`) and steps with :meth:`cached_velocity`."""
         if not self.config.has_tactile:
             return super().sample_actions(
                 images, img_masks, lang_tokens, lang_masks, state, noise=noise, num_steps=num_steps, **kwargs
@@ -541,7 +555,8 @@ class CAATPI0Policy(CAATPolicyMixin, PI0Policy):
     name = "caat_pi0"
 
     def __init__(self, config: CAATPI0Config, **kwargs):
-        # PI0Policy.__init__ hard-codes `PI0Pytorch(config)`; build CAATPI0Pytorch in its place (same order).
+        """Copy of LeRobot 0.6.1's ``PI0Policy.__init__``, which hard-codes ``PI0Pytorch(config)``; changed:
+        builds :class:`CAATPI0Pytorch` in its place, in the same order, plus CAAT's own state."""
         require_package("transformers", extra="pi")
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()
