@@ -23,7 +23,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 
 import lerobot_caat.envs  # noqa: E402, F401  (sets MUJOCO_GL, registers envs)
-from lerobot_caat.envs.registry import TASK_NAMES  # noqa: E402
+from lerobot_caat.envs.constants import TASK_NAMES  # noqa: E402
 
 
 def run_episode(env, seed: int, touch_blind: bool, blind_grip: float | None = None) -> dict:

@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import lerobot_caat.envs  # noqa: E402, F401  (registers the env type and gym ids)
-from lerobot_caat.envs.registry import TASK_NAMES  # noqa: E402
+from lerobot_caat.envs.constants import TASK_NAMES  # noqa: E402
 
 SMALL = {"observation_height": 32, "observation_width": 32, "tactile_height": 16, "tactile_width": 16}
 

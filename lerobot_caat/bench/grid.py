@@ -11,7 +11,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from lerobot_caat.envs.registry import TASK_NAMES
+from lerobot_caat.envs.constants import TASK_NAMES
 
 # Method name (as in the paper's tables) -> display label and `--policy.*` overrides on the backbone preset.
 METHODS: dict[str, tuple[str, dict[str, object]]] = {

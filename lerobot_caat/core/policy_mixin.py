@@ -95,8 +95,7 @@ class CAATPolicyMixin:
 
     def reset_tactile_reference(self) -> None:
         """Forget the episode's reference: the next observation becomes T_ref (first_frame mode)."""
-        if hasattr(self, "_episode_reference"):
-            self._episode_reference.reset()
+        self._episode_reference.reset()
 
     # ------------------------------------------------------------------------------------------
     # Inputs

@@ -10,7 +10,8 @@ from lerobot_caat.envs._gl import configure_mujoco_gl
 configure_mujoco_gl()
 
 from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig  # noqa: E402
-from lerobot_caat.envs.registry import GYM_NAMESPACE, TASK_NAMES, register_envs  # noqa: E402
+from lerobot_caat.envs.constants import GYM_NAMESPACE, TASK_NAMES  # noqa: E402
+from lerobot_caat.envs.registry import register_envs  # noqa: E402
 
 register_envs()
 

@@ -8,23 +8,20 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from lerobot_caat.envs.registry import (
+from lerobot_caat.envs.constants import (
     ACTION_DIM,
+    CAMERAS,
+    DEFAULT_EPISODE_STEPS,
     GYM_NAMESPACE,
     MAX_TACTILE_RES,
     MIN_TACTILE_RES,
     STATE_DIM,
+    TACTILE_SENSORS,
     TASK_NAMES,
-    default_episode_steps,
+    check_resolution,
 )
 
-CAMERAS = ("front",)
-TACTILE_SENSORS = ("tactile_left", "tactile_right")
-
-
-def _check_res(name: str, value: int, lo: int, hi: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
-        raise ValueError(f"--env.{name}={value!r} is invalid: expected an integer in [{lo}, {hi}].")
+__all__ = ["CAMERAS", "TACTILE_SENSORS", "CaatTactileEnvConfig"]
 
 
 @EnvConfig.register_subclass("caat_tactile")
@@ -56,10 +53,10 @@ class CaatTactileEnvConfig(EnvConfig):
     def __post_init__(self) -> None:
         if self.task not in TASK_NAMES:
             raise ValueError(f"--env.task={self.task!r} is unknown. Valid tasks: {list(TASK_NAMES)}.")
-        _check_res("observation_height", self.observation_height, 16, 1024)
-        _check_res("observation_width", self.observation_width, 16, 1024)
-        _check_res("tactile_height", self.tactile_height, MIN_TACTILE_RES, MAX_TACTILE_RES)
-        _check_res("tactile_width", self.tactile_width, MIN_TACTILE_RES, MAX_TACTILE_RES)
+        check_resolution("--env.observation_height", self.observation_height, 16, 1024)
+        check_resolution("--env.observation_width", self.observation_width, 16, 1024)
+        check_resolution("--env.tactile_height", self.tactile_height, MIN_TACTILE_RES, MAX_TACTILE_RES)
+        check_resolution("--env.tactile_width", self.tactile_width, MIN_TACTILE_RES, MAX_TACTILE_RES)
         if self.fps != 20:
             raise ValueError(f"--env.fps={self.fps} is invalid: caat_tactile runs its controller at 20 Hz.")
         if self.episode_length is not None and self.episode_length < 1:
@@ -89,7 +86,7 @@ class CaatTactileEnvConfig(EnvConfig):
 
     @property
     def max_episode_steps(self) -> int:
-        return self.episode_length or default_episode_steps(self.task)
+        return self.episode_length or DEFAULT_EPISODE_STEPS
 
     @property
     def gym_kwargs(self) -> dict:

@@ -4,17 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-GYM_NAMESPACE = "caat_tactile"
-TASK_NAMES = ("LiftBottle-v0", "LiftCan-v0", "InsertTube-v0", "PutBottleInShelf-v0", "PullOutKey-v0")
-DEFAULT_EPISODE_STEPS = 150
-ACTION_DIM = 5
-STATE_DIM = 7
-MIN_TACTILE_RES = 16
-MAX_TACTILE_RES = 256
-
-
-def default_episode_steps(task: str) -> int:
-    return DEFAULT_EPISODE_STEPS
+from lerobot_caat.envs.constants import DEFAULT_EPISODE_STEPS, GYM_NAMESPACE, TASK_NAMES
 
 
 def register_envs() -> None:
@@ -26,6 +16,6 @@ def register_envs() -> None:
         gym.register(
             id=env_id,
             entry_point="lerobot_caat.envs.tactile_env:CaatTactileEnv",
-            max_episode_steps=default_episode_steps(name),
+            max_episode_steps=DEFAULT_EPISODE_STEPS,
             kwargs={"task": name},
         )

@@ -20,7 +20,26 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from lerobot_caat.envs._gl import configure_mujoco_gl
-from lerobot_caat.envs.registry import ACTION_DIM, MAX_TACTILE_RES, MIN_TACTILE_RES, STATE_DIM
+from lerobot_caat.envs.constants import (
+    ACTION_DIM,
+    ACTION_HIGH,
+    ACTION_LOW,
+    CONTROL_HZ,
+    FINGER_OPEN,
+    GEL_OFFSET,
+    MAX_GRIP_FORCE,
+    MAX_GRIP_STEP,
+    MAX_POS_STEP,
+    MAX_TACTILE_RES,
+    MAX_YAW_STEP,
+    MIN_TACTILE_RES,
+    N_SUBSTEPS,
+    PAD_HALF,
+    PHYSICS_DT,
+    STATE_DIM,
+    TACTILE_SENSORS,
+    check_resolution,
+)
 
 configure_mujoco_gl()
 
@@ -30,25 +49,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-CONTROL_HZ = 20
-PHYSICS_DT = 0.002
-N_SUBSTEPS = int(round(1.0 / CONTROL_HZ / PHYSICS_DT))
-MAX_GRIP_FORCE = 15.0  # N per finger at grip command 1.0
-MAX_POS_STEP = 0.01  # m per control step
-MAX_YAW_STEP = 0.1  # rad per control step
-MAX_GRIP_STEP = 0.1  # grip command units per control step
-FINGER_OPEN = 0.05  # pad face distance from the hand centre line when fully open (m)
-PAD_HALF = (0.012, 0.015)  # pad half-size: horizontal, vertical (m)
-GEL_OFFSET = 0.001  # tactile plate sits this far in front of the pad face: emulated gel thickness (m)
-SENSORS = ("tactile_left", "tactile_right")
-ACTION_LOW = np.array([-0.25, -0.25, 0.0, -np.pi / 2, -1.0], dtype=np.float32)
-ACTION_HIGH = np.array([0.25, 0.25, 0.35, np.pi / 2, 1.0], dtype=np.float32)
-
-
-def _validate_res(name: str, value: int, lo: int, hi: int) -> int:
-    if not isinstance(value, int | np.integer) or isinstance(value, bool) or not lo <= int(value) <= hi:
-        raise ValueError(f"{name}={value!r} is invalid: expected an integer in [{lo}, {hi}].")
-    return int(value)
+from lerobot_caat.envs.tasks import make_task  # noqa: E402
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -253,18 +254,17 @@ class CaatTactileEnv(gym.Env):
         visualization_height: int = 256,
         visualization_width: int = 256,
     ) -> None:
-        from lerobot_caat.envs.tasks import make_task
 
         self.task_name = task
         # The task object (physics, expert, metrics). `task` / `task_description` are plain strings: LeRobot
         # reads them from async vector-env workers, which must pickle what they send back.
         self.task_spec = make_task(task)
-        self.obs_h = _validate_res("observation_height", observation_height, 16, 1024)
-        self.obs_w = _validate_res("observation_width", observation_width, 16, 1024)
-        self.tac_h = _validate_res("tactile_height", tactile_height, MIN_TACTILE_RES, MAX_TACTILE_RES)
-        self.tac_w = _validate_res("tactile_width", tactile_width, MIN_TACTILE_RES, MAX_TACTILE_RES)
-        self.vis_h = _validate_res("visualization_height", visualization_height, 16, 1024)
-        self.vis_w = _validate_res("visualization_width", visualization_width, 16, 1024)
+        self.obs_h = check_resolution("observation_height", observation_height, 16, 1024)
+        self.obs_w = check_resolution("observation_width", observation_width, 16, 1024)
+        self.tac_h = check_resolution("tactile_height", tactile_height, MIN_TACTILE_RES, MAX_TACTILE_RES)
+        self.tac_w = check_resolution("tactile_width", tactile_width, MIN_TACTILE_RES, MAX_TACTILE_RES)
+        self.vis_h = check_resolution("visualization_height", visualization_height, 16, 1024)
+        self.vis_w = check_resolution("visualization_width", visualization_width, 16, 1024)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r} is invalid: valid values are ['rgb_array', None].")
         self.render_mode = render_mode
@@ -287,8 +287,8 @@ class CaatTactileEnv(gym.Env):
         self.pad_geoms = [m.geom("pad_left").id, m.geom("pad_right").id]
         self.finger_bodies = [m.body("finger_left").id, m.body("finger_right").id]
         self.gripper_bodies = {m.body("hand").id, *self.finger_bodies}
-        self._sensor_adr = [m.sensor(s).adr[0] for s in SENSORS]
-        self._sensor_dim = [m.sensor(s).dim[0] for s in SENSORS]
+        self._sensor_adr = [m.sensor(s).adr[0] for s in TACTILE_SENSORS]
+        self._sensor_dim = [m.sensor(s).dim[0] for s in TACTILE_SENSORS]
         self._build_taxel_maps()
         self.task_spec.bind(self)
 
@@ -319,7 +319,7 @@ class CaatTactileEnv(gym.Env):
         m, d = self.model, self.data
         mujoco.mj_forward(m, d)
         self._taxel_index = []
-        for s, side in zip(SENSORS, ("left", "right"), strict=True):
+        for s, side in zip(TACTILE_SENSORS, ("left", "right"), strict=True):
             sid = m.sensor(s).id
             mesh = m.sensor_objid[sid]
             adr, n = m.mesh_vertadr[mesh], m.mesh_vertnum[mesh]
@@ -449,7 +449,7 @@ class CaatTactileEnv(gym.Env):
 
     def _tactile_images(self) -> dict[str, np.ndarray]:
         out = {}
-        for k, s in enumerate(SENSORS):
+        for k, s in enumerate(TACTILE_SENSORS):
             p = self.pads[k]
             # image axes: x right (= pad horizontal), y down (= -vertical)
             shear_img = np.array([p.shear[0], -p.shear[1]])
@@ -461,7 +461,7 @@ class CaatTactileEnv(gym.Env):
     def tactile_reference(self) -> dict[str, np.ndarray]:
         """No-contact reference image per sensor (noiseless, drift-free), uint8 HWC RGB."""
         ref = self.gel.reference()
-        return {s: ref.copy() for s in SENSORS}
+        return {s: ref.copy() for s in TACTILE_SENSORS}
 
     def _camera(self) -> np.ndarray:
         if self._renderer is None:

@@ -1,1 +1,1 @@
-"""CAAT policies: ``caat_act`` (and, as they land, ``caat_diffusion`` and ``caat_pi0``)."""
+"""CAAT policies: ``caat_act``, ``caat_diffusion`` and ``caat_pi0``."""

@@ -30,7 +30,7 @@ class CAATPI0Config(CAATConfig, PI0Config):
     with the CAAT partitioned attention (``fusion="caat"``), plain attention over all keys (``"concat"``)
     or gate-scaled attention (``"gate"``), blended per layer with pi0's own attention by a learnable
     weight initialised at ``caat_blend_init`` (0: a stock pi0 checkpoint behaves exactly as stock pi0).
-    ``configs/caat_pi0_paper.json`` holds the paper's settings, ``configs/caat_pi0_tiny.json`` a CPU size.
+    ``configs/caat_pi0_paper.json`` holds the paper's settings, ``configs/caat_pi0_cpu.json`` a CPU size.
     """
 
     # Prompt tokenizer: Hub id or local folder (saved with the preprocessor). Default: pi0's PaliGemma one.

@@ -1,0 +1,118 @@
+"""PullOutKey-v0: pull a key out against a hidden extraction friction without bending it."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from lerobot_caat.envs.constants import FINGER_OPEN, G
+from lerobot_caat.envs.task_base import Expert, TactileTask, TaskStatus
+from lerobot_caat.envs.tasks_lift import GraspLiftExpert
+
+if TYPE_CHECKING:
+    from lerobot_caat.envs.tactile_env import CaatTactileEnv
+
+
+class PullOutKeyTask(TactileTask):
+    name = "PullOutKey-v0"
+    touch_metric = "grip_force_ratio"
+    description = "Pull the key out of its slot without bending it."
+    default_contact_at_start = True
+    key_half = (0.012, 0.005, 0.03)
+    key_z = 0.04
+    mu = 0.8
+    crush_ratio = 2.0
+    crush_offset = 1.0
+    grip0 = 0.06
+    blind_grip = 0.2  # best constant squeeze found by `bench_envs.py sweep`
+
+    def objects_xml(self) -> str:
+        kx, ky, kz = self.key_half
+        return f"""
+    <body name="slot" pos="0 0 0">
+      <geom name="slot" type="box" pos="0 0 0.0175" size="0.03 0.02 0.0175" rgba="0.3 0.3 0.35 1"
+            contype="0" conaffinity="0"/>
+      <body name="key" pos="0 0 {self.key_z}">
+        <joint name="key" type="slide" axis="0 0 1" range="0 0.06" damping="0.2" armature="0.05"/>
+        <geom name="key" type="box" size="{kx} {ky} {kz}" mass="0.02" rgba="0.85 0.7 0.25 1"
+              friction="{self.mu} 0.01 0.0005" condim="4"/>
+      </body>
+    </body>"""
+
+    def bind(self, env: CaatTactileEnv) -> None:
+        super().bind(env)
+        m = env.model
+        self.slot = m.body("slot").id
+        self.key_body = m.body("key").id
+        self.key_geom = m.geom("key").id
+        self.key_q = m.joint("key").qposadr[0]
+        self.key_dof = m.joint("key").dofadr[0]
+
+    def reset(self, rng: np.random.Generator, contact_at_start: bool) -> None:
+        env = self.env
+        self.key_xy = rng.uniform(-0.04, 0.04, 2)
+        env.model.body_pos[self.slot] = [*self.key_xy, 0.0]
+        self.extraction = float(np.exp(rng.uniform(np.log(0.5), np.log(12.0))))
+        self.anchor = 0.0
+        self.required_force = (self.extraction + 0.02 * G) / (2 * self.mu)
+        self.crush_force = self.crush_ratio * self.required_force + self.crush_offset
+        self.peak_force = 0.0
+        self.grasp_z = self.key_z + 0.015
+        if contact_at_start:
+            env.set_hand(
+                np.array([*self.key_xy, self.grasp_z]), 0.0, (FINGER_OPEN - self.key_half[1] - 0.001,) * 2
+            )
+            env._target[4] = self.grip0
+            env.settle(0.3)
+        else:
+            env.set_hand(np.array([*rng.uniform(-0.05, 0.05, 2), rng.uniform(0.17, 0.22)]))
+            env.settle(0.05)
+
+    def slip_speed(self) -> float:
+        env = self.env
+        return float(abs(env.data.qvel[env._dof["hand_z"]] - env.data.qvel[self.key_dof]))
+
+    def before_substep(self) -> None:
+        """Stick-slip extraction friction: a stiff spring to a sticking point, saturating at the hidden force."""
+        d = self.env.data
+        k, c = 3000.0, 20.0
+        f = -k * (d.qpos[self.key_q] - self.anchor) - c * d.qvel[self.key_dof]
+        if abs(f) > self.extraction:
+            f = np.sign(f) * self.extraction
+            self.anchor = d.qpos[self.key_q] + f / k
+        d.qfrc_applied[self.key_dof] = f
+
+    def evaluate(self) -> TaskStatus:
+        env = self.env
+        self.peak_force = max(self.peak_force, env.grip_force)
+        pulled = float(env.data.qpos[self.key_q])
+        status = TaskStatus(
+            metrics={
+                "peak_grip_force": self.peak_force,
+                "required_grip_force": self.required_force,
+                "grip_force_ratio": self.peak_force / self.required_force,
+                "pulled_out": pulled,
+            }
+        )
+        if env.grip_force > self.crush_force:
+            status.failed, status.reason = True, "bent"
+        elif pulled > 0.045:
+            status.success = True
+        return status
+
+    def make_expert(self, seed: int, touch_blind: bool = False) -> Expert:
+        return GraspLiftExpert(
+            self,
+            seed,
+            touch_blind,
+            grasp_xy=lambda: self.key_xy,
+            grasp_z=self.key_z + 0.015,
+            lift_dz=0.003,
+            grip0=self.grip0,
+            rule="shear",
+            mu_min=self.mu,
+            gain=1.4,
+            blind_grip=self.blind_grip,
+            slip_boost=True,
+        )
