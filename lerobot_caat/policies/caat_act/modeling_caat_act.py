@@ -151,46 +151,18 @@ class CAATACT(ACT):
             return super().forward(batch)
         inputs = self.caat_handoff.require_inputs()
         mu, log_sigma_x2, latent_sample = self._latent(batch)
-        batch_size = latent_sample.shape[0]
-
-        # Proprio group: latent, robot state, env state (1-D tokens with learned positions).
-        encoder_in_tokens = [self.encoder_latent_input_proj(latent_sample)]
-        encoder_in_pos_embed = list(self.encoder_1d_feature_pos_embed.weight.unsqueeze(1))
-        if self.config.robot_state_feature:
-            encoder_in_tokens.append(self.encoder_robot_state_input_proj(batch[OBS_STATE]))
-        if self.config.env_state_feature:
-            encoder_in_tokens.append(self.encoder_env_state_input_proj(batch[OBS_ENV_STATE]))
-        n_proprio = len(encoder_in_tokens)
-        proprio = torch.stack(encoder_in_tokens, dim=0)
-
-        # Camera group: ResNet feature-map pixels with 2-D sinusoidal positions.
-        cam_tokens, cam_pos = [], []
-        for img in batch.get(OBS_IMAGES, []):
-            cam_features = self.backbone(img)["feature_map"]
-            pos = self.encoder_cam_feat_pos_embed(cam_features).to(dtype=cam_features.dtype)
-            cam_features = self.encoder_img_feat_input_proj(cam_features)
-            cam_tokens.append(einops.rearrange(cam_features, "b c h w -> (h w) b c"))
-            cam_pos.append(einops.rearrange(pos, "b c h w -> (h w) b c"))
-        cams = torch.cat(cam_tokens, dim=0) if cam_tokens else proprio[:0]
-
-        # Tactile group: masked tokens (exactly zero where masked) with grid + sensor positions.
+        proprio, proprio_pos = self._proprio_group(batch, latent_sample)
+        cams, cam_pos = self._camera_group(batch, proprio)
         tokens = self.caat.tokenize(inputs.tactile, inputs.reference, contact_labels=inputs.labels)
         self.caat_handoff.tokens = tokens
-        tactile = tokens.tokens.transpose(0, 1)
+        tactile = tokens.tokens.transpose(0, 1)  # (S*N, B, D), exactly zero where masked
         if self.config.fusion == "gate":
             alpha, one_minus_alpha = self.caat.gate()
             cams, tactile = cams * alpha, tactile * one_minus_alpha
 
         encoder_in = torch.cat([proprio, cams, tactile], dim=0)
-        pos_embed = torch.cat(
-            [
-                torch.stack(encoder_in_pos_embed, dim=0),
-                *cam_pos,
-                tokens.pos.unsqueeze(1).to(encoder_in.dtype),
-            ],
-            dim=0,
-        )
-        n_cam = cams.shape[0]
+        pos_embed = torch.cat([proprio_pos, cam_pos, tokens.pos.unsqueeze(1).to(encoder_in.dtype)], dim=0)
+        n_proprio, n_cam = proprio.shape[0], cams.shape[0]
         layout = ModalityLayout(
             [
                 (ModalityGroup.PROPRIO, 0, n_proprio),
@@ -200,10 +172,45 @@ class CAATACT(ACT):
         )
         key_padding_mask = None
         if tokens.ignored_keys is not None:
-            visible = torch.zeros(batch_size, n_proprio + n_cam, dtype=torch.bool, device=encoder_in.device)
+            visible = tokens.ignored_keys.new_zeros(tokens.ignored_keys.shape[0], n_proprio + n_cam)
             key_padding_mask = torch.cat([visible, tokens.ignored_keys], dim=1)
-
         encoder_out = self.encoder(encoder_in, pos_embed=pos_embed, key_padding_mask=key_padding_mask)
+        decoder_out = self._decode(encoder_out, pos_embed, layout, key_padding_mask, tokens)
+        actions = self.action_head(decoder_out.transpose(0, 1))
+        return actions, (mu, log_sigma_x2)
+
+    def _proprio_group(self, batch: dict[str, Tensor], latent: Tensor) -> tuple[Tensor, Tensor]:
+        """Latent, robot state, env state: (P, B, D) tokens and their (P, 1, D) learned positions."""
+        tokens = [self.encoder_latent_input_proj(latent)]
+        if self.config.robot_state_feature:
+            tokens.append(self.encoder_robot_state_input_proj(batch[OBS_STATE]))
+        if self.config.env_state_feature:
+            tokens.append(self.encoder_env_state_input_proj(batch[OBS_ENV_STATE]))
+        positions = self.encoder_1d_feature_pos_embed.weight.unsqueeze(1)[: len(tokens)]
+        return torch.stack(tokens, dim=0), positions
+
+    def _camera_group(self, batch: dict[str, Tensor], like: Tensor) -> tuple[Tensor, Tensor]:
+        """ResNet feature-map pixels of every camera: (C, B, D) tokens and (C, B, D) 2-D sine positions."""
+        cam_tokens, cam_pos = [], []
+        for img in batch.get(OBS_IMAGES, []):
+            cam_features = self.backbone(img)["feature_map"]
+            pos = self.encoder_cam_feat_pos_embed(cam_features).to(dtype=cam_features.dtype)
+            cam_features = self.encoder_img_feat_input_proj(cam_features)
+            cam_tokens.append(einops.rearrange(cam_features, "b c h w -> (h w) b c"))
+            cam_pos.append(einops.rearrange(pos, "b c h w -> (h w) b c"))
+        if not cam_tokens:
+            return like[:0], like[:0, :1]
+        return torch.cat(cam_tokens, dim=0), torch.cat(cam_pos, dim=0)
+
+    def _decode(
+        self,
+        encoder_out: Tensor,
+        pos_embed: Tensor,
+        layout: ModalityLayout,
+        key_padding_mask: Tensor | None,
+        tokens,
+    ) -> Tensor:
+        """ACT's decoder, every layer reading the memory through the readout of ``fusion``."""
         readout = Readout(self.config.fusion, layout, key_padding_mask)
         if self.config.fusion == "caat":
             gamma_v, gamma_tau = self.caat.scaling(tokens.contact)
@@ -211,6 +218,7 @@ class CAATACT(ACT):
         record = self.caat_handoff.record
         if record is not None:
             readout.weights = []
+        batch_size = encoder_out.shape[1]
         decoder_in = torch.zeros(
             (self.config.chunk_size, batch_size, self.config.dim_model),
             dtype=pos_embed.dtype,
@@ -231,8 +239,7 @@ class CAATACT(ACT):
                 layout=layout,
                 gammas=None if readout.scales is None else [s.detach() for s in readout.scales],
             )
-        actions = self.action_head(decoder_out.transpose(0, 1))
-        return actions, (mu, log_sigma_x2)
+        return decoder_out
 
     def _latent(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None, Tensor]:
         """ACT's VAE encoder (training) or the zero latent (inference): the first part of LeRobot 0.6.1's
