@@ -404,61 +404,15 @@ class CAATDiffusionModel(DiffusionModel):
     # Observation tokens (computed once per batch / action chunk)
     # ----------------------------------------------------------------------------------------------
     def _prepare_global_conditioning(self, batch: dict[str, Tensor]) -> ObservationContext:
-        config = self.config
-        state = batch[OBS_STATE]
-        batch_size, n_obs = state.shape[:2]
+        batch_size, n_obs = batch[OBS_STATE].shape[:2]
         step = self.obs_step_embed.weight  # (T, D)
-
-        # Proprio group: state (and env state) token per observation step.
-        proprio = [self.state_proj(state) + self.proprio_embed.weight[0] + step]
-        if config.env_state_feature:
-            proprio.append(self.env_state_proj(batch[OBS_ENV_STATE]) + self.proprio_embed.weight[1] + step)
-        proprio = torch.cat(proprio, dim=1)
-
-        # Camera group: ResNet feature-map tokens per camera and observation step.
-        cameras = proprio[:, :0]
-        if config.image_features:
-            images = batch[OBS_IMAGES]  # (B, T, Ncam, C, H, W)
-            if config.use_separate_rgb_encoder_per_camera:
-                per_camera = einops.rearrange(images, "b s n ... -> n (b s) ...")
-                feats = torch.stack(
-                    [enc(x) for enc, x in zip(self.rgb_encoder, per_camera, strict=True)], dim=1
-                )
-            else:
-                flat = self.rgb_encoder(einops.rearrange(images, "b s n ... -> (b s n) ..."))
-                feats = einops.rearrange(flat, "(bs n) l d -> bs n l d", n=images.shape[2])
-            feats = einops.rearrange(feats, "(b s) n l d -> b s n l d", b=batch_size, s=n_obs)
-            feats = feats + self.camera_embed.weight[None, None, :, None] + step[None, :, None, None]
-            cameras = feats.flatten(1, 3)
-
-        # Tactile group: masked tactile tokens per sensor and observation step.
+        proprio = self._proprio_tokens(batch, step)
+        cameras = self._camera_tokens(batch, step) if self.config.image_features else proprio[:, :0]
         tactile, key_padding_mask, scales = proprio[:, :0], None, None
-        if config.has_tactile:
-            tokens = self._tactile_tokens(self.caat_handoff.require_inputs(), batch_size, n_obs)
-            tactile = tokens.tokens.reshape(batch_size, -1, config.dim_model)
-            positions = tokens.pos.unsqueeze(0) + step.unsqueeze(1)  # (T, S*N, D)
-            tactile = tactile + positions.reshape(1, -1, config.dim_model).to(tactile.dtype)
-            if config.fusion == "gate":
-                alpha, one_minus_alpha = self.caat.gate()
-                cameras, tactile = cameras * alpha, tactile * one_minus_alpha
-            if tokens.ignored_keys is not None:
-                keep = ~tokens.ignored_keys.reshape(batch_size, -1)
-                if config.drop_masked_tactile_tokens:
-                    tactile, keep = compact_kept_tokens(tactile, keep)
-                visible = torch.zeros(
-                    batch_size, proprio.shape[1] + cameras.shape[1], dtype=torch.bool, device=tactile.device
-                )
-                key_padding_mask = torch.cat([visible, ~keep], dim=1)
-                if not bool(key_padding_mask.any()):
-                    # E.g. batch 1 after dropping masked tokens: no mask keeps the attention fast paths.
-                    key_padding_mask = None
-            if config.fusion == "caat":
-                # z of the current (last) observation step switches the gammas.
-                contact = tokens.contact.reshape(batch_size, n_obs)[:, -1]
-                gamma_v, gamma_tau = self.caat.scaling(contact)
-                # In the readout's group order (see TransformerDenoiser.forward).
-                groups = (ModalityGroup.PROPRIO, ModalityGroup.CAMERA, ModalityGroup.TACTILE)
-                scales = scales_for(groups, gamma_v, gamma_tau)
+        if self.config.has_tactile:
+            cameras, tactile, key_padding_mask, scales = self._tactile_group(
+                cameras, proprio.shape[1], batch_size, n_obs, step
+            )
         record = self.caat_handoff.record
         if record is not None and self.caat_handoff.tokens is not None:
             gammas = None if scales is None else [s.detach() for s in scales]
@@ -471,6 +425,64 @@ class CAATDiffusionModel(DiffusionModel):
             scales=scales,
             record=record,
         )
+
+    def _proprio_tokens(self, batch: dict[str, Tensor], step: Tensor) -> Tensor:
+        """(B, T*K, D): the state (and env state) token of every observation step."""
+        proprio = [self.state_proj(batch[OBS_STATE]) + self.proprio_embed.weight[0] + step]
+        if self.config.env_state_feature:
+            proprio.append(self.env_state_proj(batch[OBS_ENV_STATE]) + self.proprio_embed.weight[1] + step)
+        return torch.cat(proprio, dim=1)
+
+    def _camera_tokens(self, batch: dict[str, Tensor], step: Tensor) -> Tensor:
+        """(B, T*Ncam*L, D): ResNet feature-map tokens per camera and observation step."""
+        images = batch[OBS_IMAGES]  # (B, T, Ncam, C, H, W)
+        batch_size, n_obs = images.shape[:2]
+        if self.config.use_separate_rgb_encoder_per_camera:
+            per_camera = einops.rearrange(images, "b s n ... -> n (b s) ...")
+            feats = torch.stack([enc(x) for enc, x in zip(self.rgb_encoder, per_camera, strict=True)], dim=1)
+        else:
+            flat = self.rgb_encoder(einops.rearrange(images, "b s n ... -> (b s n) ..."))
+            feats = einops.rearrange(flat, "(bs n) l d -> bs n l d", n=images.shape[2])
+        feats = einops.rearrange(feats, "(b s) n l d -> b s n l d", b=batch_size, s=n_obs)
+        feats = feats + self.camera_embed.weight[None, None, :, None] + step[None, :, None, None]
+        return feats.flatten(1, 3)
+
+    def _tactile_group(
+        self, cameras: Tensor, n_proprio: int, batch_size: int, n_obs: int, step: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor | None, list[Tensor] | None]:
+        """Masked tactile tokens per sensor and observation step, and what they change in the sequence.
+
+        Returns the cameras (scaled by the gate for fusion="gate"), the (B, K, D) tactile tokens (compacted
+        when masked tokens are dropped), the key padding mask over [proprio, cameras, tactile] (None when
+        no key is ignored) and the readout's per-group scales (fusion="caat").
+        """
+        config = self.config
+        tokens = self._tactile_tokens(self.caat_handoff.require_inputs(), batch_size, n_obs)
+        tactile = tokens.tokens.reshape(batch_size, -1, config.dim_model)
+        positions = tokens.pos.unsqueeze(0) + step.unsqueeze(1)  # (T, S*N, D)
+        tactile = tactile + positions.reshape(1, -1, config.dim_model).to(tactile.dtype)
+        if config.fusion == "gate":
+            alpha, one_minus_alpha = self.caat.gate()
+            cameras, tactile = cameras * alpha, tactile * one_minus_alpha
+        key_padding_mask = None
+        if tokens.ignored_keys is not None:
+            keep = ~tokens.ignored_keys.reshape(batch_size, -1)
+            if config.drop_masked_tactile_tokens:
+                tactile, keep = compact_kept_tokens(tactile, keep)
+            visible = keep.new_zeros(batch_size, n_proprio + cameras.shape[1])
+            key_padding_mask = torch.cat([visible, ~keep], dim=1)
+            if not bool(key_padding_mask.any()):
+                # E.g. batch 1 after dropping masked tokens: no mask keeps the attention fast paths.
+                key_padding_mask = None
+        scales = None
+        if config.fusion == "caat":
+            # z of the current (last) observation step switches the gammas.
+            contact = tokens.contact.reshape(batch_size, n_obs)[:, -1]
+            gamma_v, gamma_tau = self.caat.scaling(contact)
+            # In the readout's group order (see TransformerDenoiser.forward).
+            groups = (ModalityGroup.PROPRIO, ModalityGroup.CAMERA, ModalityGroup.TACTILE)
+            scales = scales_for(groups, gamma_v, gamma_tau)
+        return cameras, tactile, key_padding_mask, scales
 
     def _tactile_tokens(self, inputs: TactileInputs, batch_size: int, n_obs: int) -> TactileTokens:
         """Tokenize (B, T, S, C, H, W) frames step by step (B*T samples); keep the tokens for the policy."""
