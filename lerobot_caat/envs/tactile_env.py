@@ -273,6 +273,26 @@ class CaatTactileEnv(gym.Env):
         self.drift_std = float(tactile_drift_std)
         self.task_description = self.task = self.task_spec.description
 
+        self._build_model()
+        self.task_spec.bind(self)
+
+        self.gel = GelSightRenderer(self.tac_h, self.tac_w)
+        self._renderer: mujoco.Renderer | None = None
+        self._vis_renderer: mujoco.Renderer | None = None
+        self._cam_id = self.model.camera("front").id
+
+        self.observation_space = self._observation_space()
+        self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
+        self._target = np.zeros(5)
+        self._noise_rng = np.random.default_rng(0)
+        self._drift = np.zeros((2, 3))
+        self.pads = [PadReading(), PadReading()]
+        self.step_count = 0
+        self.contact_at_start = False
+
+    # ------------------------------------------------------------------ construction steps
+    def _build_model(self) -> None:
+        """The MuJoCo model of the gripper and the task's objects, and the addresses the env reads."""
         taxels = (int(np.clip(self.tac_w // 2, 12, 48)), int(np.clip(self.tac_h // 2, 12, 48)))
         offscreen = max(self.obs_h, self.obs_w, self.vis_h, self.vis_w)
         self.model = mujoco.MjModel.from_xml_string(
@@ -290,28 +310,16 @@ class CaatTactileEnv(gym.Env):
         self._sensor_adr = [m.sensor(s).adr[0] for s in TACTILE_SENSORS]
         self._sensor_dim = [m.sensor(s).dim[0] for s in TACTILE_SENSORS]
         self._build_taxel_maps()
-        self.task_spec.bind(self)
 
-        self.gel = GelSightRenderer(self.tac_h, self.tac_w)
-        self._renderer: mujoco.Renderer | None = None
-        self._vis_renderer: mujoco.Renderer | None = None
-        self._cam_id = m.camera("front").id
-
+    def _observation_space(self) -> spaces.Dict:
         img = spaces.Box(0, 255, (self.obs_h, self.obs_w, 3), np.uint8)
         tac = spaces.Box(0, 255, (self.tac_h, self.tac_w, 3), np.uint8)
-        self.observation_space = spaces.Dict(
+        return spaces.Dict(
             {
                 "pixels": spaces.Dict({"front": img, "tactile_left": tac, "tactile_right": tac}),
                 "agent_pos": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
             }
         )
-        self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
-        self._target = np.zeros(5)
-        self._noise_rng = np.random.default_rng(0)
-        self._drift = np.zeros((2, 3))
-        self.pads = [PadReading(), PadReading()]
-        self.step_count = 0
-        self.contact_at_start = False
 
     # ------------------------------------------------------------------ model helpers
     def _build_taxel_maps(self) -> None:

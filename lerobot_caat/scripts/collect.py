@@ -327,61 +327,72 @@ def _scan_staging(staging: Path) -> dict[int, bool]:
     return done
 
 
-def collect(cfg: CollectConfig) -> Path:
-    """Run the collection; returns the dataset root."""
-    from lerobot.utils.constants import HF_LEROBOT_HOME
-    from tqdm import tqdm
+class _AttemptLedger:
+    """Outcomes of the staged attempts; the dataset is the first ``num_episodes`` successes in attempt order."""
 
-    root = Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
-    staging_exists = Path(str(root) + ".staging").exists()
-    if root.exists() and (root / "meta" / "info.json").exists() and not staging_exists:
-        differences = _finished_dataset_differences(cfg, root)
-        if not differences:
-            print(
-                f"Dataset at {root} already holds the {cfg.num_episodes} requested episodes, collected with "
-                "these settings: nothing to collect."
-            )
-            return root
-        raise FileExistsError(
-            f"A dataset already exists at {root} ({differences}). Choose another --dataset.root or delete it first."
-        )
-    staging = _prepare_staging(cfg, root)
-    done = _scan_staging(staging)
-    max_attempts = cfg.max_attempts or 3 * cfg.num_episodes + 20
-    workers = cfg.num_workers or min(8, os.cpu_count() or 1)
-    max_steps = cfg.env.max_episode_steps
+    def __init__(self, cfg: CollectConfig, staging: Path, done: dict[int, bool]):
+        self.cfg, self.staging, self.done = cfg, staging, done
+        self.max_attempts = cfg.max_attempts or 3 * cfg.num_episodes + 20
 
-    def n_success_prefix() -> tuple[int, int]:
+    def success_prefix(self) -> tuple[int, int]:
         """Successes/failures among the contiguous staged prefix that counts towards the dataset."""
         s = f = 0
-        for i in range(max_attempts):
-            if i not in done or s >= cfg.num_episodes:
+        for i in range(self.max_attempts):
+            if i not in self.done or s >= self.cfg.num_episodes:
                 break
-            s, f = (s + 1, f) if done[i] else (s, f + 1)
+            s, f = (s + 1, f) if self.done[i] else (s, f + 1)
         return s, f
 
-    s0, f0 = n_success_prefix()
-    if done:
-        logger.info(f"Resuming from {staging}: {len(done)} staged attempts ({s0} usable successes).")
-    t0 = time.perf_counter()
-    pbar = tqdm(total=cfg.num_episodes, initial=s0, desc=f"collecting {cfg.env.task}", unit="ep")
-    pbar.set_postfix(discarded=f0)
-
-    def pending():
-        for i in range(max_attempts):
-            if i not in done:
+    def pending(self):
+        """Jobs of the attempts not staged yet, in attempt order."""
+        cfg = self.cfg
+        for i in range(self.max_attempts):
+            if i not in self.done:
                 yield (
                     i,
                     cfg.seed + i,
                     expert_seed(cfg.seed, i),
-                    max_steps,
+                    cfg.env.max_episode_steps,
                     cfg.expert_touch_blind,
-                    str(staging),
+                    str(self.staging),
                 )
 
+    def kept(self) -> list[int]:
+        return sorted(i for i, ok in self.done.items() if ok)[: self.cfg.num_episodes]
+
+
+def _existing_dataset_is_complete(cfg: CollectConfig, root: Path) -> bool:
+    """True when ``root`` already holds this collection; refuses a different dataset at ``root``."""
+    staging_exists = Path(str(root) + ".staging").exists()
+    if not (root.exists() and (root / "meta" / "info.json").exists() and not staging_exists):
+        return False
+    differences = _finished_dataset_differences(cfg, root)
+    if differences:
+        raise FileExistsError(
+            f"A dataset already exists at {root} ({differences}). Choose another --dataset.root or delete it first."
+        )
+    print(
+        f"Dataset at {root} already holds the {cfg.num_episodes} requested episodes, collected with "
+        "these settings: nothing to collect."
+    )
+    return True
+
+
+def _run_attempts(cfg: CollectConfig, ledger: _AttemptLedger) -> None:
+    """Run and stage attempts (in worker processes) until enough successes, with a progress bar."""
+    from tqdm import tqdm
+
+    s0, f0 = ledger.success_prefix()
+    if ledger.done:
+        logger.info(
+            f"Resuming from {ledger.staging}: {len(ledger.done)} staged attempts ({s0} usable successes)."
+        )
+    pbar = tqdm(total=cfg.num_episodes, initial=s0, desc=f"collecting {cfg.env.task}", unit="ep")
+    pbar.set_postfix(discarded=f0)
+
     def record(idx: int, ok: bool) -> bool:
-        done[idx] = ok
-        s, f = n_success_prefix()
+        ledger.done[idx] = ok
+        s, f = ledger.success_prefix()
         pbar.n = s
         pbar.set_postfix(discarded=f, refresh=False)
         pbar.refresh()
@@ -389,30 +400,44 @@ def collect(cfg: CollectConfig) -> Path:
 
     if s0 < cfg.num_episodes:
         env_cfg_dict = {k: v for k, v in asdict(cfg.env).items() if k not in ("features", "features_map")}
+        workers = cfg.num_workers or min(8, os.cpu_count() or 1)
         if workers == 1:
             _worker_init(env_cfg_dict)
-            for job in pending():
+            for job in ledger.pending():
                 idx, ok, _, _ = _run_and_stage(job)
                 if record(idx, ok):
                     break
         else:
             ctx = mp.get_context("forkserver")
             with ctx.Pool(workers, initializer=_worker_init, initargs=(env_cfg_dict,)) as pool:
-                for idx, ok, _, _ in pool.imap(_run_and_stage, pending(), chunksize=1):
+                for idx, ok, _, _ in pool.imap(_run_and_stage, ledger.pending(), chunksize=1):
                     if record(idx, ok):
                         pool.terminate()
                         break
     pbar.close()
-    s, f = n_success_prefix()
+
+
+def collect(cfg: CollectConfig) -> Path:
+    """Run the collection; returns the dataset root."""
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    root = Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
+    if _existing_dataset_is_complete(cfg, root):
+        return root
+    staging = _prepare_staging(cfg, root)
+    ledger = _AttemptLedger(cfg, staging, _scan_staging(staging))
+    t0 = time.perf_counter()
+    _run_attempts(cfg, ledger)
+    s, f = ledger.success_prefix()
     if s < cfg.num_episodes:
         raise RuntimeError(
-            f"Only {s} successful episodes in {max_attempts} attempts ({f} discarded); raise --max_attempts."
+            f"Only {s} successful episodes in {ledger.max_attempts} attempts ({f} discarded); raise --max_attempts."
         )
-    kept = sorted(i for i, ok in done.items() if ok)[: cfg.num_episodes]
-    last = kept[-1]
-    discarded = sum(1 for i, ok in done.items() if not ok and i < last)
-    collect_s = time.perf_counter() - t0
-    logger.info(f"{cfg.num_episodes} successful episodes, {discarded} discarded, in {collect_s:.1f} s.")
+    kept = ledger.kept()
+    discarded = sum(1 for i, ok in ledger.done.items() if not ok and i < kept[-1])
+    logger.info(
+        f"{cfg.num_episodes} successful episodes, {discarded} discarded, in {time.perf_counter() - t0:.1f} s."
+    )
     print(f"Kept {cfg.num_episodes} successful episodes; discarded {discarded} failed attempts.")
 
     ds = build_dataset(cfg, root, [_stage_path(staging, i, True) for i in kept])
