@@ -177,6 +177,7 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
     (other_cells / files[1].name).write_text(json.dumps(flipped))
     report = run_cli("lerobot-caat-bench", f"--config={other_grid}", "--report").stdout
     assert "Paired differences against grid `tiny`" in report
-    row = next(line for line in report.splitlines() if line.startswith("| LiftBottle-v0 | 2 | CAAT"))
+    section = report.split("Paired differences against grid `tiny`")[1]
+    row = next(line for line in section.splitlines() if line.startswith("| LiftBottle-v0 | 2 | CAAT"))
     base = sum(not e["success"] for e in episodes) / len(episodes)  # the original cell's success
     assert f"| {100 * (1 - 2 * base):+.1f} |" in row and row.endswith("| 4 |")
