@@ -180,4 +180,4 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
     section = report.split("Paired differences against grid `tiny`")[1]
     row = next(line for line in section.splitlines() if line.startswith("| LiftBottle-v0 | 2 | CAAT"))
     base = sum(not e["success"] for e in episodes) / len(episodes)  # the original cell's success
-    assert f"| {100 * (1 - 2 * base):+.1f} |" in row and row.endswith("| 4 |")
+    assert f"| {100 * (1 - 2 * base):+.1f} |" in row and row.endswith("| 4 |") and "| 5 |" in row

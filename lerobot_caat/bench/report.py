@@ -193,20 +193,32 @@ def comparison_table(groups: dict, baseline: Path) -> list[str]:
         "",
         f"## Paired differences against grid `{baseline.name}` (same task, budget, method and episodes)",
         "",
-        f"| task | demos | method | this grid % | `{baseline.name}` % | difference (points) | 95% interval | "
-        "episodes |",
-        "|---|---:|---|---:|---:|---:|---|---:|",
+        f"| task | demos | method | training seeds | this grid % | `{baseline.name}` % | difference (points) | "
+        "95% interval | episodes |",
+        "|---|---:|---|---|---:|---:|---:|---|---:|",
     ]
     shared = sorted(set(groups) & set(other), key=lambda k: (k[0], -k[1], method_order(METHODS).index(k[2])))
     if not shared:
-        return [*lines, f"| no finished cell of `{baseline.name}` matches this grid's cells | | | | | | | |"]
+        return [
+            *lines,
+            f"| no finished cell of `{baseline.name}` matches this grid's cells | | | | | | | | |",
+        ]
     for key in shared:
-        sa, sb = _pooled_scores(groups[key]), _pooled_scores(other[key])
+        # Only the training seeds both grids have: a seed missing on one side would not be paired.
+        train_seeds = {c.data["cell"]["seed"] for c in groups[key]} & {
+            c.data["cell"]["seed"] for c in other[key]
+        }
+        if not train_seeds:
+            continue
+        mine = [c for c in groups[key] if c.data["cell"]["seed"] in train_seeds]
+        theirs = [c for c in other[key] if c.data["cell"]["seed"] in train_seeds]
+        sa, sb = _pooled_scores(mine), _pooled_scores(theirs)
         seeds = sorted(set(sa) & set(sb))
         mean, lo, hi = paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds])
         task, demos, method = key
         lines.append(
-            f"| {task} | {demos} | {METHODS[method][0]} | {_pct(statistics.mean(sa[s] for s in seeds))} | "
+            f"| {task} | {demos} | {METHODS[method][0]} | {', '.join(map(str, sorted(train_seeds)))} | "
+            f"{_pct(statistics.mean(sa[s] for s in seeds))} | "
             f"{_pct(statistics.mean(sb[s] for s in seeds))} | {100 * mean:+.1f} | "
             f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(seeds)} |"
         )
