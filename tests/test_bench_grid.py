@@ -110,6 +110,7 @@ def test_every_paper_method_is_defined():
         ({"env": {"tactile_size": 8}}, r"grid.env: unknown caat_tactile option\(s\) \['tactile_size'\]"),
         ({"policy_overrides": {"fusion": "concat"}}, r"policy_overrides sets \['fusion'\]"),
         ({"compare_to": ["t"]}, r"compare_to names this grid itself \('t'\)"),
+        ({"tasks": ["InsertTube-v0"]}, r"\['InsertTube-v0'\] start in contact.*reference_mode"),
     ],
 )
 def test_bad_grids_are_refused_naming_the_key(tmp_path, changes, message):
@@ -123,3 +124,19 @@ def test_committed_grids_are_valid_and_named_after_their_file(grid, monkeypatch)
     cfg = GridConfig.from_json(ROOT / "benchmarks" / "grids" / grid)
     assert cfg.name == grid.removesuffix(".json")
     assert cfg.cells()
+
+
+def test_image_references_are_each_tasks_collected_no_contact_images(tmp_path):
+    from lerobot_caat.bench.run import GridRunner
+
+    grid = GridConfig.from_json(
+        _grid(tmp_path, tasks=["InsertTube-v0"], policy_overrides={"reference_mode": "image"})
+    )
+    cell = next(c for c in grid.cells() if c.uses_tactile)
+    command = GridRunner(grid).train_command(cell)
+    folder = GridRunner(grid).dataset_root("InsertTube-v0") / "meta" / "tactile_reference"
+    images = [str(folder / "tactile_left.png"), str(folder / "tactile_right.png")]
+    assert f"--policy.reference_images={json.dumps(images, separators=(',', ':'))}" in command
+    assert "--policy.reference_mode=image" in command
+    # Starting out of contact, the first frame is a fine reference: no choice needed.
+    GridConfig.from_json(_grid(tmp_path, tasks=["InsertTube-v0"], env={"contact_at_start": False}))

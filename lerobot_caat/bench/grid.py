@@ -147,6 +147,7 @@ class GridConfig:
             raise ValueError(
                 f"grid.env: unknown caat_tactile option(s) {bad_env}; valid: {sorted(valid_env)}."
             )
+        self._check_references()
         clash = sorted(set(self.policy_overrides) & {k for m in self.methods for k in METHODS[m][1]})
         if clash:
             raise ValueError(f"grid.policy_overrides sets {clash}, which the methods define; remove them.")
@@ -168,6 +169,23 @@ class GridConfig:
                     f"({demo_seeds.start}..{demo_seeds.stop - 1}) at {sorted(overlap)[:5]}...; move "
                     "eval.seed_start so that evaluation never sees a training episode."
                 )
+
+    def _check_references(self) -> None:
+        """A task that starts in contact has a touched first frame: the default first-frame reference would
+        make Dynamic Tactile Masking mask all touch. Such a grid must choose its reference explicitly."""
+        from lerobot_caat.envs.tasks import TASKS
+
+        in_contact = [
+            t for t in self.tasks if self.env.get("contact_at_start", TASKS[t].default_contact_at_start)
+        ]
+        uses_touch = any(METHODS[m][1].get("use_tactile", True) is not False for m in self.methods)
+        if in_contact and uses_touch and "reference_mode" not in self.policy_overrides:
+            raise ValueError(
+                f"grid.tasks {in_contact} start in contact, so the default reference_mode='first_frame' is a "
+                "touched frame and Dynamic Tactile Masking would mask all touch. Set grid.policy_overrides "
+                '{"reference_mode": "image"} (each task\'s collected no-contact images, filled in per task), '
+                'or {"reference_mode": "first_frame"} explicitly, or grid.env {"contact_at_start": false}.'
+            )
 
     def env_config(self, task: str, evaluation: bool = False):
         from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig

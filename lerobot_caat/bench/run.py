@@ -33,6 +33,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lerobot_caat.bench.grid import METHODS, Cell, GridConfig
+from lerobot_caat.envs.constants import TACTILE_SENSORS
 
 CELL_FORMAT = 1
 
@@ -172,6 +173,10 @@ class GridRunner:
         g = self.grid
         out = self.train_dir(cell)
         settings = {**g.policy_overrides, **METHODS[cell.method][1]}
+        if settings.get("reference_mode") == "image" and "reference_images" not in settings:
+            # The no-contact image per sensor that lerobot-caat-collect stores with the task's collection.
+            folder = self.dataset_root(cell.task) / "meta" / "tactile_reference"
+            settings["reference_images"] = [str(folder / f"{sensor}.png") for sensor in TACTILE_SENSORS]
         overrides = [f"--policy.{k}={_cli_value(v)}" for k, v in settings.items()]
         episodes = ",".join(str(i) for i in range(cell.demos))
         return [
