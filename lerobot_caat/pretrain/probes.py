@@ -36,10 +36,9 @@ def encode_all(
 
 def _standardise(train: Tensor, test: Tensor) -> tuple[Tensor, Tensor]:
     mean, std = train.mean(0), train.std(0).clamp_min(1e-6)
-    ones = torch.ones
     return (
-        torch.cat([(train - mean) / std, ones(train.shape[0], 1)], 1),
-        torch.cat([(test - mean) / std, ones(test.shape[0], 1)], 1),
+        torch.cat([(train - mean) / std, train.new_ones(train.shape[0], 1)], 1),
+        torch.cat([(test - mean) / std, test.new_ones(test.shape[0], 1)], 1),
     )
 
 

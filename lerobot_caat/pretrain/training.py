@@ -68,7 +68,7 @@ def save_training_state(
 
 def load_training_state(out: Path, model: nn.Module, optimizer: torch.optim.Optimizer, config: dict) -> int:
     """Restore model, optimizer and RNG; the step to continue from. Refuses a run with other settings."""
-    state = torch.load(out / "checkpoints" / STATE_FILE, map_location="cpu", weights_only=False)
+    state = torch.load(out / "checkpoints" / STATE_FILE, map_location="cpu", weights_only=True)
     changed = sorted(
         k
         for k in set(config) | set(state["config"])
@@ -93,7 +93,10 @@ def warmup_cosine(step: int, total: int, warmup: int) -> float:
 
 
 def resolve_device(device: str | None) -> torch.device:
-    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    """LeRobot's device choice: the requested device (refused if unavailable), else the best one found."""
+    from lerobot.utils.device_utils import auto_select_torch_device, get_safe_torch_device
+
+    return get_safe_torch_device(device) if device else auto_select_torch_device()
 
 
 def check_pretraining_config(cfg, positive: tuple[str, ...]) -> None:
