@@ -28,10 +28,15 @@ import argparse
 import functools
 import platform
 import statistics
+import sys
 import time
 from datetime import date
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the tests' tiny sizes, not a copy
+from caat_pi0_test_utils import TINY_CAAT_FIELDS, TINY_PI0_FIELDS  # noqa: E402
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
@@ -53,20 +58,10 @@ def sizes(full: bool, device: str, dtype: str) -> tuple[dict, dict, int, int, in
         pi0 = {"dtype": dtype, "train_expert_only": True}  # pi0 defaults: 224^2, chunk 50, 10 steps
         caat = {"tactile_image_size": (256, 256), "tactile_patch_size": 16, "tactile_encoder_dim": 384}
         return pi0, caat, 224, 256, 2
-    pi0 = {
-        "paligemma_variant": "gemma_tiny",
-        "action_expert_variant": "gemma_tiny",
-        "image_resolution": (32, 32),
-        "chunk_size": 4,
-        "n_action_steps": 4,
-        "max_state_dim": 8,
-        "max_action_dim": 8,
-        "num_inference_steps": 2,
-        "tokenizer_max_length": 8,
-    }
-    caat = {"vision_variant": "siglip_tiny", "tactile_image_size": (16, 16), "tactile_patch_size": 4}
-    caat |= {"tactile_encoder_dim": 16, "contact_detector_channels": 4}
-    return pi0, caat, 32, 16, 1
+    # The tests' tiny sizes (tests/caat_pi0_test_utils.py); device and push_to_hub are set by main().
+    pi0 = {k: v for k, v in TINY_PI0_FIELDS.items() if k not in ("device", "push_to_hub")}
+    caat = dict(TINY_CAAT_FIELDS)
+    return pi0, caat, pi0["image_resolution"][0], caat["tactile_image_size"][0], 1
 
 
 def features(cam: int, tac: int, cams: int, tactile: bool):

@@ -5,7 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from caat_test_utils import ACTION_DIM, CAM_SIZE, CAMERA_KEY, STATE_DIM, TACTILE_KEYS, TACTILE_SIZE
+from caat_test_utils import ACTION_DIM, CAM_SIZE, CAMERA_KEY, STATE_DIM, TACTILE_KEYS, TACTILE_SIZE, TINY_CAAT
+
+from lerobot_caat.cli_args import cli_flags
 
 # Tiny pi0 on CPU: Gemma width 64 x 2 layers, a 1-layer SigLIP on 32^2 cameras (16 tokens), 4-step chunks.
 TINY_PI0_FIELDS = {
@@ -21,36 +23,12 @@ TINY_PI0_FIELDS = {
     "device": "cpu",
     "push_to_hub": False,
 }
-TINY_CAAT_FIELDS = {
-    "vision_variant": "siglip_tiny",
-    "tactile_image_size": (TACTILE_SIZE, TACTILE_SIZE),
-    "tactile_patch_size": 4,
-    "tactile_encoder_dim": 16,
-    "contact_detector_channels": 4,
-}
+TINY_CAAT_FIELDS = {"vision_variant": "siglip_tiny", **TINY_CAAT}
 
 
 def tiny_cli_args(tokenizer: Path) -> list[str]:
-    """`lerobot-train` flags for the tiny caat_pi0 (same sizes as :data:`TINY_PI0_FIELDS`)."""
-    return [
-        "--policy.paligemma_variant=gemma_tiny",
-        "--policy.action_expert_variant=gemma_tiny",
-        "--policy.vision_variant=siglip_tiny",
-        f"--policy.image_resolution=[{CAM_SIZE},{CAM_SIZE}]",
-        "--policy.chunk_size=4",
-        "--policy.n_action_steps=4",
-        "--policy.max_state_dim=8",
-        "--policy.max_action_dim=8",
-        "--policy.num_inference_steps=2",
-        "--policy.tokenizer_max_length=8",
-        f"--policy.tokenizer_name={tokenizer}",
-        f"--policy.tactile_image_size=[{TACTILE_SIZE},{TACTILE_SIZE}]",
-        "--policy.tactile_patch_size=4",
-        "--policy.tactile_encoder_dim=16",
-        "--policy.contact_detector_channels=4",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-    ]
+    """`lerobot-train` flags for the tiny caat_pi0 (:data:`TINY_PI0_FIELDS` + :data:`TINY_CAAT_FIELDS`)."""
+    return cli_flags("policy", {**TINY_PI0_FIELDS, **TINY_CAAT_FIELDS, "tokenizer_name": str(tokenizer)})
 
 
 def make_tiny_tokenizer(folder: Path) -> Path:
@@ -147,3 +125,7 @@ def raw_batch(batch_size: int = 2, seed: int = 0, contact: bool = True) -> dict:
             frame[:, :, 4:10, 4:10] = torch.rand(batch_size, 3, 6, 6, generator=g)
         batch[key] = frame
     return batch
+
+
+def caat_param_names(policy) -> list[str]:
+    return sorted(k for k in policy.state_dict() if k.startswith("model.caat."))

@@ -1,4 +1,4 @@
-"""Helpers shared by the tests: a tiny real LeRobotDataset v3 writer, CLI runner, constants."""
+"""Helpers shared by the tests: tiny sizes per backbone, a tiny real LeRobotDataset v3 writer, the CLI runner."""
 
 from __future__ import annotations
 
@@ -9,29 +9,51 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_caat.cli_args import cli_flags
+
 BIN = Path(sys.executable).parent
 TACTILE_KEYS = ["observation.images.tactile_left", "observation.images.tactile_right"]
 CAMERA_KEY = "observation.images.front"
 CAM_SIZE, TACTILE_SIZE, STATE_DIM, ACTION_DIM = 32, 16, 6, 4
 
-# Small enough that a CLI training step takes well under a second on 2 CPU cores.
-TINY_ACT_ARGS = [
-    "--policy.dim_model=32",
-    "--policy.n_heads=2",
-    "--policy.dim_feedforward=64",
-    "--policy.n_encoder_layers=1",
-    "--policy.n_decoder_layers=1",
-    "--policy.n_vae_encoder_layers=1",
-    "--policy.chunk_size=4",
-    "--policy.n_action_steps=4",
-    "--policy.pretrained_backbone_weights=null",
-    "--policy.tactile_image_size=[16,16]",
-    "--policy.tactile_patch_size=4",
-    "--policy.tactile_encoder_dim=16",
-    "--policy.contact_detector_channels=4",
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-]
+# The tiny size of each backbone: one dict per backbone, used as config fields by the unit tests and turned
+# into `lerobot-train` flags by `cli_flags("policy", ...)`. Small enough that a CLI training step takes well
+# under a second on 2 CPU cores. `TINY_CAAT` is the tactile side, the same for all three backbones.
+TINY_CAAT = {
+    "tactile_image_size": (TACTILE_SIZE, TACTILE_SIZE),
+    "tactile_patch_size": 4,
+    "tactile_encoder_dim": 16,
+    "contact_detector_channels": 4,
+}
+TINY_ACT = {
+    "dim_model": 32,
+    "n_heads": 2,
+    "dim_feedforward": 64,
+    "n_encoder_layers": 1,
+    "n_decoder_layers": 2,
+    "n_vae_encoder_layers": 1,
+    "chunk_size": 4,
+    "n_action_steps": 4,
+    "pretrained_backbone_weights": None,
+    "device": "cpu",
+    "push_to_hub": False,
+}
+TINY_DIFFUSION = {
+    "dim_model": 32,
+    "n_heads": 2,
+    "dim_feedforward": 64,
+    "n_layers": 2,
+    "horizon": 10,
+    "n_action_steps": 8,
+    "n_obs_steps": 2,
+    "num_train_timesteps": 20,
+    "pretrained_backbone_weights": None,
+    "use_group_norm": True,
+    "device": "cpu",
+    "push_to_hub": False,
+}
+# tiny caat_pi0: see caat_pi0_test_utils.py (it needs a tokenizer folder).
+TINY_ACT_ARGS = cli_flags("policy", {**TINY_ACT, **TINY_CAAT})
 
 
 def synthetic_tactile_frame(rng: np.random.Generator, contact: bool, size: int = TACTILE_SIZE) -> np.ndarray:

@@ -21,3 +21,11 @@ def tactile_dataset(tmp_path_factory) -> tuple[str, Path]:
     root = tmp_path_factory.mktemp("data") / "caat_tiny"
     write_tactile_dataset(root)
     return "local/caat_tiny", root
+
+
+@pytest.fixture(scope="session")
+def tokenizer(tmp_path_factory) -> Path:
+    """A tiny offline word-level tokenizer folder for caat_pi0 (the Hub's PaliGemma tokenizer is unreachable)."""
+    from caat_pi0_test_utils import make_tiny_tokenizer
+
+    return make_tiny_tokenizer(tmp_path_factory.mktemp("tok") / "tiny_tokenizer")

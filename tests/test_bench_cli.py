@@ -14,7 +14,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from caat_test_utils import TINY_ACT_ARGS, run_cli  # noqa: E402
+from caat_test_utils import TINY_ACT, TINY_CAAT, run_cli  # noqa: E402
 
 from lerobot_caat.bench.evaluate import EpisodeInfoRecorder, TactileAblation  # noqa: E402
 from lerobot_caat.envs.configuration_caat_tactile import TACTILE_SENSORS  # noqa: E402
@@ -67,11 +67,7 @@ def test_shuffled_ablation_replays_another_episodes_touch():
 
 
 def _grid(tmp_path: Path) -> Path:
-    overrides = {}
-    for arg in TINY_ACT_ARGS:
-        key, value = arg.removeprefix("--policy.").split("=", 1)
-        overrides[key] = value
-    overrides.pop("push_to_hub")
+    overrides = {k: v for k, v in {**TINY_ACT, **TINY_CAAT}.items() if k != "push_to_hub"}
     grid = {
         "name": "tiny",
         "policy_config": str(ROOT / "configs/caat_act_bench_cpu.json"),

@@ -6,7 +6,16 @@ import logging
 
 import pytest
 import torch
-from caat_test_utils import ACTION_DIM, CAM_SIZE, CAMERA_KEY, STATE_DIM, TACTILE_KEYS, TACTILE_SIZE
+from caat_test_utils import (
+    ACTION_DIM,
+    CAM_SIZE,
+    CAMERA_KEY,
+    STATE_DIM,
+    TACTILE_KEYS,
+    TACTILE_SIZE,
+    TINY_ACT,
+    TINY_CAAT,
+)
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
@@ -16,25 +25,6 @@ from lerobot_caat.core.tactile_images import prepare_tactile
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
 from lerobot_caat.policies.caat_act.modeling_caat_act import CAATACTPolicy
 from lerobot_caat.processor import CAATTactileProcessorStep
-
-TINY = {
-    "dim_model": 32,
-    "n_heads": 2,
-    "dim_feedforward": 64,
-    "n_encoder_layers": 1,
-    "n_decoder_layers": 2,
-    "n_vae_encoder_layers": 1,
-    "chunk_size": 4,
-    "n_action_steps": 4,
-    "pretrained_backbone_weights": None,
-    "device": "cpu",
-}
-CAAT_TINY = {
-    "tactile_image_size": (16, 16),
-    "tactile_patch_size": 4,
-    "tactile_encoder_dim": 16,
-    "contact_detector_channels": 4,
-}
 
 
 def features(tactile: bool = True, channels: int = 3) -> dict[str, PolicyFeature]:
@@ -56,7 +46,7 @@ def make_policy(seed: int = 0, **overrides) -> CAATACTPolicy:
     torch.manual_seed(seed)
     feats = overrides.pop("input_features", None) or features()
     cfg = CAATACTConfig(
-        input_features=feats, output_features=dict(OUTPUTS), **{**TINY, **CAAT_TINY, **overrides}
+        input_features=feats, output_features=dict(OUTPUTS), **{**TINY_ACT, **TINY_CAAT, **overrides}
     )
     return CAATACTPolicy(cfg)
 
@@ -66,8 +56,8 @@ def make_batch(b: int = 4, seed: int = 1, tactile: bool = True, references: bool
     batch = {
         CAMERA_KEY: torch.rand(b, 3, CAM_SIZE, CAM_SIZE, generator=g),
         "observation.state": torch.randn(b, STATE_DIM, generator=g),
-        "action": torch.randn(b, TINY["chunk_size"], ACTION_DIM, generator=g),
-        "action_is_pad": torch.zeros(b, TINY["chunk_size"], dtype=torch.bool),
+        "action": torch.randn(b, TINY_ACT["chunk_size"], ACTION_DIM, generator=g),
+        "action_is_pad": torch.zeros(b, TINY_ACT["chunk_size"], dtype=torch.bool),
     }
     if tactile:
         for key in TACTILE_KEYS:
@@ -88,7 +78,7 @@ def make_batch(b: int = 4, seed: int = 1, tactile: bool = True, references: bool
 def test_caat_act_without_tactile_is_stock_act(how):
     torch.manual_seed(0)
     stock = ACTPolicy(
-        ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY)
+        ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY_ACT)
     )
     switch = {"use_tactile": False} if how == "use_tactile_false" else {"tactile_keys": []}
     feats = features(tactile=how == "use_tactile_false")
@@ -165,7 +155,7 @@ def test_caat_readout_uses_contact_gammas_and_masked_tokens_follow_the_form(form
     else:  # paper: zeroed tokens stay keys, so gamma_tau(0) = 0.3 still weighs the tactile readout
         torch.testing.assert_close(w[2, :, tac].sum(-1), torch.full_like(w[2, :, 0], 0.3))
         assert (w[2, :, tac] > 0).all()
-    assert len(rec["weights"]) == TINY["n_decoder_layers"]
+    assert len(rec["weights"]) == TINY_ACT["n_decoder_layers"]
     assert not policy.record_attention
 
 
@@ -369,10 +359,10 @@ def test_save_load_round_trip_is_exact(tmp_path):
 def test_stock_act_checkpoint_loads_into_caat_act(tmp_path, caplog):
     torch.manual_seed(0)
     stock = ACTPolicy(
-        ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY)
+        ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY_ACT)
     )
     stock.save_pretrained(tmp_path)
-    cfg = CAATACTConfig(input_features=features(), output_features=dict(OUTPUTS), **TINY, **CAAT_TINY)
+    cfg = CAATACTConfig(input_features=features(), output_features=dict(OUTPUTS), **TINY_ACT, **TINY_CAAT)
     with caplog.at_level(logging.WARNING):
         policy = CAATACTPolicy.from_pretrained(tmp_path, config=cfg)
     caat_keys = sorted(k for k in policy.state_dict() if k.startswith("model.caat."))
@@ -384,10 +374,10 @@ def test_stock_act_checkpoint_loads_into_caat_act(tmp_path, caplog):
 
 def test_checkpoint_that_does_not_fit_is_rejected(tmp_path):
     torch.manual_seed(0)
-    stock_cfg = ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY)
+    stock_cfg = ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY_ACT)
     stock_cfg.use_vae = False
     ACTPolicy(stock_cfg).save_pretrained(tmp_path)
-    cfg = CAATACTConfig(input_features=features(), output_features=dict(OUTPUTS), **TINY, **CAAT_TINY)
+    cfg = CAATACTConfig(input_features=features(), output_features=dict(OUTPUTS), **TINY_ACT, **TINY_CAAT)
     with pytest.raises(ValueError, match="does not fit"):
         CAATACTPolicy.from_pretrained(tmp_path, config=cfg)
 

@@ -1,7 +1,6 @@
-"""``caat_diffusion``: the real ``lerobot-train`` CLI per fusion mode, resume, loading, inference, bad inputs.
+"""``caat_diffusion`` model and policy: cache and masking exactness, references, determinism, presets, config.
 
-Everything runs on a tiny LeRobotDataset v3 written here (camera 32x32, two 16x16 tactile streams,
-6-D state, 4-D action, per-sensor contact labels) with a tiny denoiser, one torch thread per process.
+The real ``lerobot-train`` CLI runs are in ``test_caat_diffusion_cli.py``. Tiny denoiser, one torch thread.
 """
 
 from __future__ import annotations
@@ -14,10 +13,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
-from caat_test_utils import lerobot_train, run_cli, synthetic_tactile_frame, write_tactile_dataset  # noqa: E402
+from caat_diffusion_test_utils import model_batch, raw_observation, tiny_config  # noqa: E402
+from caat_test_utils import ACTION_DIM, CAMERA_KEY, TACTILE_KEYS, TACTILE_SIZE  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401  (registers caat_diffusion before any config is parsed)
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, ModalityGroup  # noqa: E402
@@ -32,162 +31,6 @@ from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import (  # no
 torch.set_num_threads(1)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-REPO_ID = "local/caat_diffusion_tiny"
-CAMERA = "observation.images.front"
-TACTILE = ["observation.images.tactile_left", "observation.images.tactile_right"]
-CAM, TAC, STATE_DIM, ACTION_DIM = 32, 16, 6, 4
-
-TINY_ARGS = {
-    "dim_model": 32,
-    "n_heads": 2,
-    "dim_feedforward": 64,
-    "n_layers": 2,
-    "horizon": 10,
-    "n_action_steps": 8,
-    "n_obs_steps": 2,
-    "num_train_timesteps": 20,
-    "pretrained_backbone_weights": None,
-    "use_group_norm": True,
-    "tactile_image_size": (16, 16),
-    "tactile_patch_size": 4,
-    "tactile_encoder_dim": 16,
-    "contact_detector_channels": 4,
-    "device": "cpu",
-    "push_to_hub": False,
-}
-
-
-def cli_args(overrides: dict | None = None) -> list[str]:
-    args = {**TINY_ARGS, **(overrides or {})}
-    out = []
-    for key, value in args.items():
-        if value is None:
-            value = "null"
-        elif isinstance(value, bool):
-            value = str(value).lower()
-        elif isinstance(value, tuple):
-            value = "[" + ",".join(str(v) for v in value) + "]"
-        out.append(f"--policy.{key}={value}")
-    return out
-
-
-def write_dataset(root: Path, episodes: int = 3, frames: int = 12, seed: int = 0) -> Path:
-    """A real LeRobotDataset v3 (image storage): contact starts halfway through each episode."""
-    return write_tactile_dataset(root, repo_id=REPO_ID, episodes=episodes, frames=frames, seed=seed)
-
-
-def raw_observation(seed: int = 0, contact: bool = False) -> dict[str, torch.Tensor]:
-    """One unbatched observation as an env gives it after LeRobot's preprocess_observation."""
-    rng = np.random.default_rng(seed)
-    obs = {
-        CAMERA: torch.rand(3, CAM, CAM, generator=torch.Generator().manual_seed(seed)),
-        "observation.state": torch.from_numpy(rng.normal(size=STATE_DIM).astype(np.float32)),
-    }
-    for key in TACTILE:
-        obs[key] = torch.from_numpy(synthetic_tactile_frame(rng, contact)).permute(2, 0, 1).float() / 255.0
-    return obs
-
-
-def tiny_config(**overrides) -> CAATDiffusionConfig:
-    from lerobot.configs.types import FeatureType, PolicyFeature
-
-    visual = FeatureType.VISUAL
-    kwargs = {**TINY_ARGS, **overrides}
-    return CAATDiffusionConfig(
-        input_features={
-            CAMERA: PolicyFeature(visual, (3, CAM, CAM)),
-            **{k: PolicyFeature(visual, (3, TAC, TAC)) for k in TACTILE},
-            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
-            "observation.contact": PolicyFeature(FeatureType.STATE, (2,)),
-        },
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
-        **kwargs,
-    )
-
-
-def model_batch(
-    batch_size: int = 3, n_obs: int = 2, horizon: int = 10, seed: int = 0
-) -> dict[str, torch.Tensor]:
-    """A processed training batch (what the preprocessor hands ``forward``), references attached."""
-    g = torch.Generator().manual_seed(seed)
-    batch = {
-        CAMERA: torch.rand(batch_size, n_obs, 3, CAM, CAM, generator=g),
-        "observation.state": torch.randn(batch_size, n_obs, STATE_DIM, generator=g),
-        "observation.contact": torch.randint(0, 2, (batch_size, n_obs, 2), generator=g).float(),
-        "action": torch.randn(batch_size, horizon, ACTION_DIM, generator=g),
-        "action_is_pad": torch.zeros(batch_size, horizon, dtype=torch.bool),
-    }
-    for key in TACTILE:
-        batch[key] = torch.rand(batch_size, n_obs, 3, TAC, TAC, generator=g) * 2 - 1
-        batch[f"{key}.reference"] = torch.rand(batch_size, n_obs, 3, TAC, TAC, generator=g) * 2 - 1
-    batch[TACTILE_PREPARED_KEY] = torch.tensor(True)  # as the caat_tactile_processor step marks it
-    return batch
-
-
-# ------------------------------------------------------------------------------------------------
-# Fixtures
-# ------------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def dataset_root(tmp_path_factory) -> Path:
-    return write_dataset(tmp_path_factory.mktemp("data") / "caat_diffusion_tiny")
-
-
-def train(dataset_root: Path, output_dir: Path, steps: int, overrides: dict | None = None, *extra: str):
-    args = [*cli_args(overrides), "--dataset.use_imagenet_stats=false", "--seed=1", *extra]
-    return lerobot_train("caat_diffusion", (REPO_ID, dataset_root), output_dir, *args, steps=steps)[1]
-
-
-@pytest.fixture(scope="module")
-def trained(dataset_root, tmp_path_factory) -> Path:
-    """A caat-fusion run of the real CLI (2 steps); returns its output dir."""
-    out = tmp_path_factory.mktemp("runs") / "caat"
-    proc = train(dataset_root, out, 2)
-    assert "contact_loss" in proc.stdout + proc.stderr
-    return out
-
-
-def pretrained_dir(run: Path) -> Path:
-    return run / "checkpoints" / "last" / "pretrained_model"
-
-
-# ------------------------------------------------------------------------------------------------
-# The real CLI
-# ------------------------------------------------------------------------------------------------
-def test_cli_train_caat_writes_checkpoint(trained):
-    model_dir = pretrained_dir(trained)
-    config = json.loads((model_dir / "config.json").read_text())
-    assert config["type"] == "caat_diffusion"
-    assert config["horizon"] == 10  # stock Diffusion rejects this horizon
-    assert sorted(config["tactile_features"]) == TACTILE
-    assert "observation.contact" not in config["input_features"]
-    for name in (
-        "model.safetensors",
-        "policy_preprocessor.json",
-        "policy_postprocessor.json",
-        "train_config.json",
-    ):
-        assert (model_dir / name).is_file(), name
-    steps = json.loads((model_dir / "policy_preprocessor.json").read_text())["steps"]
-    names = [s.get("registry_name") for s in steps]
-    assert "caat_tactile_processor" in names
-    assert {"rename_observations_processor", "device_processor", "normalizer_processor"} <= set(names)
-
-
-@pytest.mark.parametrize("fusion", ["concat", "gate"])
-def test_cli_train_other_fusion_modes(dataset_root, tmp_path, fusion):
-    train(dataset_root, tmp_path / fusion, 2, {"fusion": fusion})
-    config = json.loads((pretrained_dir(tmp_path / fusion) / "config.json").read_text())
-    assert config["fusion"] == fusion
-
-
-def test_cli_resume(trained):
-    config_path = pretrained_dir(trained) / "train_config.json"
-    run_cli("lerobot-train", f"--config_path={config_path}", "--resume=true", "--steps=4", "--save_freq=4")
-    assert (trained / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()
-    state = json.loads(
-        (trained / "checkpoints" / "last" / "training_state" / "training_step.json").read_text()
-    )
-    assert state["step"] == 4
 
 
 def preset_config(name: str) -> tuple[dict, CAATDiffusionConfig]:
@@ -219,52 +62,14 @@ def test_paper_preset_parses():
     assert set(preset) <= {f.name for f in TrainPipelineConfig.__dataclass_fields__.values()}
 
 
-# ------------------------------------------------------------------------------------------------
-# Loading, processors, inference on raw observations
-# ------------------------------------------------------------------------------------------------
-def load_trained(run: Path):
-    from lerobot.policies.factory import make_pre_post_processors
-
-    model_dir = pretrained_dir(run)
-    policy = CAATDiffusionPolicy.from_pretrained(model_dir)
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(model_dir))
-    return policy, pre, post
-
-
-def test_from_pretrained_select_action_raw_observations(trained):
-    policy, pre, post = load_trained(trained)
-    assert not policy.training
-    assert getattr(policy, "newly_initialized_keys", []) == []
-    policy.reset()
-    torch.manual_seed(0)
-    actions = []
-    for step in range(10):  # n_action_steps = 8: two chunks
-        obs = pre(raw_observation(step, contact=step >= 5))
-        action = post(policy.select_action(obs))
-        assert action.shape == (1, ACTION_DIM) and torch.isfinite(action).all()
-        actions.append(action)
-    # The reference was captured from the first observation of the episode...
-    first = pre(raw_observation(0))
-    captured = policy._episode_reference.frames
-    expected = torch.stack([first[k] for k in TACTILE], dim=-4)
-    torch.testing.assert_close(captured[:, 0], expected)
-    # ...and is recaptured after reset().
-    policy.reset()
-    assert policy._episode_reference.frames is None
-    assert all(len(q) == 0 for q in policy._queues.values())
-    policy.select_action(pre(raw_observation(42, contact=True)))
-    second = pre(raw_observation(42, contact=True))
-    torch.testing.assert_close(
-        policy._episode_reference.frames[:, 0], torch.stack([second[k] for k in TACTILE], -4)
-    )
-
-
 def test_recorded_reference_keys_are_queued_per_observation_step():
-    refs = [f"{k}_ref" for k in TACTILE]
+    refs = [f"{k}_ref" for k in TACTILE_KEYS]
     config = tiny_config(reference_mode="key", reference_keys=refs, num_train_timesteps=4)
     from lerobot.configs.types import FeatureType, PolicyFeature
 
-    config.input_features.update({r: PolicyFeature(FeatureType.VISUAL, (3, TAC, TAC)) for r in refs})
+    config.input_features.update(
+        {r: PolicyFeature(FeatureType.VISUAL, (3, TACTILE_SIZE, TACTILE_SIZE)) for r in refs}
+    )
     torch.manual_seed(0)
     policy = CAATDiffusionPolicy(config).eval()
     assert not any(r in policy.config.input_features for r in refs)
@@ -273,27 +78,12 @@ def test_recorded_reference_keys_are_queued_per_observation_step():
     }  # has <key>.reference
     step[TACTILE_PREPARED_KEY] = torch.tensor(True)
     policy.select_action(step)
-    assert len(policy._queues[f"{TACTILE[0]}.reference"]) == config.n_obs_steps
+    assert len(policy._queues[f"{TACTILE_KEYS[0]}.reference"]) == config.n_obs_steps
     assert policy._episode_reference.frames is None  # the recorded reference was used, nothing captured
     missing = {k: v for k, v in step.items() if not k.endswith(".reference")}
     policy.reset()
     with pytest.raises(KeyError, match="reference"):
         policy.select_action(missing)
-
-
-def test_ddim_selectable_at_inference_without_retraining(trained):
-    policy, pre, post = load_trained(trained)
-    assert type(policy.diffusion.noise_scheduler).__name__ == "DDPMScheduler"
-    calls = []
-    handle = policy.diffusion.denoiser.register_forward_hook(lambda *a: calls.append(1))
-    policy.config.inference_scheduler_type = "DDIM"
-    policy.config.num_inference_steps = 5
-    policy.reset()
-    action = post(policy.select_action(pre(raw_observation(0))))
-    handle.remove()
-    assert len(calls) == 5 and torch.isfinite(action).all()
-    # Training still noises with the training scheduler.
-    assert type(policy.diffusion.noise_scheduler).__name__ == "DDPMScheduler"
 
 
 def test_save_load_exact(tmp_path):
@@ -381,11 +171,13 @@ def test_dropping_masked_tactile_tokens_is_exact(fusion, contact):
     config = tiny_config(fusion=fusion, num_train_timesteps=4, masked_tactile_tokens="drop")
     policy = CAATDiffusionPolicy(config).eval()
     batch = {k: v for k, v in model_batch(3).items() if not k.startswith("action")}
-    for key in TACTILE:
+    for key in TACTILE_KEYS:
         batch[f"{key}.reference"] = batch[key].clone()
         if contact:
             batch[key][0, :, :, :8, :8] = torch.rand(2, 3, 8, 8)  # sample 0: a quarter changed
-            batch[key][2, -1] = torch.rand(3, TAC, TAC)  # sample 2: all changed at the current step
+            batch[key][2, -1] = torch.rand(
+                3, TACTILE_SIZE, TACTILE_SIZE
+            )  # sample 2: all changed at the current step
     noise = torch.randn(3, 10, ACTION_DIM)
     outputs, widths = [], []
     for drop in (True, False):
@@ -410,7 +202,7 @@ def test_zeroed_tactile_tokens_stay_keys(fusion):
     policy = CAATDiffusionPolicy(tiny_config(fusion=fusion, num_train_timesteps=4)).eval()
     assert policy.config.masked_tactile_tokens == "zero"
     batch = {k: v for k, v in model_batch(3).items() if not k.startswith("action")}
-    for key in TACTILE:
+    for key in TACTILE_KEYS:
         batch[f"{key}.reference"] = batch[key].clone()  # nothing changed: every tactile token masked
     with policy.capture_attention() as record:
         policy.predict_action_chunk(batch, noise=torch.randn(3, 10, ACTION_DIM))
@@ -487,7 +279,7 @@ def test_observation_states_do_not_depend_on_noisy_actions():
     batch = {k: v for k, v in model_batch(2).items() if not k.startswith("action")}
     policy.hand_tactile_inputs(batch)
     inputs_batch = dict(batch)
-    inputs_batch["observation.images"] = torch.stack([inputs_batch[CAMERA]], dim=-4)
+    inputs_batch["observation.images"] = torch.stack([inputs_batch[CAMERA_KEY]], dim=-4)
     ctx = policy.diffusion._prepare_global_conditioning(inputs_batch)
     denoiser = policy.diffusion.denoiser
     denoiser(torch.randn(2, 10, ACTION_DIM), torch.tensor([1, 5]), ctx)
@@ -560,7 +352,7 @@ def test_without_tactile_is_a_camera_state_transformer():
     loss, metrics = policy.forward(model_batch())
     assert torch.isfinite(loss) and metrics == {}
     policy.eval()
-    obs = {k: v[:1, -1] for k, v in model_batch().items() if k in (CAMERA, "observation.state")}
+    obs = {k: v[:1, -1] for k, v in model_batch().items() if k in (CAMERA_KEY, "observation.state")}
     assert policy.select_action(obs).shape == (1, ACTION_DIM)
 
 
@@ -573,45 +365,3 @@ def test_config_validation():
         tiny_config(inference_scheduler_type="Euler")
     with pytest.raises(ValueError, match="fusion"):
         tiny_config(fusion="sum")
-
-
-# ------------------------------------------------------------------------------------------------
-# Bad inputs raise clear errors
-# ------------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def loaded(trained):
-    return load_trained(trained)
-
-
-def test_missing_tactile_key(loaded):
-    policy, pre, _ = loaded
-    obs = raw_observation()
-    del obs[TACTILE[1]]
-    with pytest.raises(KeyError, match="tactile_right"):
-        pre(obs)
-    policy.reset()
-    processed = pre(raw_observation())
-    del processed[TACTILE[0]]
-    with pytest.raises(KeyError, match="tactile_left"):
-        policy.select_action(processed)
-
-
-def test_wrong_channel_count(loaded):
-    policy, pre, _ = loaded
-    obs = raw_observation()
-    obs[TACTILE[0]] = obs[TACTILE[0]][:1]
-    with pytest.raises(ValueError, match="channels"):
-        pre(obs)
-    policy.reset()
-    processed = pre(raw_observation())
-    processed[TACTILE[1]] = processed[TACTILE[1]][:, :1]
-    with pytest.raises(ValueError, match="channels"):
-        policy.select_action(processed)
-
-
-def test_nan_tactile(loaded):
-    policy, pre, _ = loaded
-    obs = raw_observation()
-    obs[TACTILE[0]][0, 0, 0] = float("nan")
-    with pytest.raises(ValueError, match="NaN"):
-        pre(obs)

@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 import torch
-from caat_test_utils import TACTILE_KEYS
+from caat_test_utils import TACTILE_KEYS, TINY_ACT
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.processor import PolicyProcessorPipeline, ProcessorStepRegistry
 from PIL import Image
-from test_caat_act import OUTPUTS, TINY, features, make_policy
+from test_caat_act import OUTPUTS, features, make_policy
 
 from lerobot_caat.core.constants import reference_key
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
@@ -80,7 +80,7 @@ def test_image_mode_reference_is_saved_with_the_preprocessor(tmp_path):
     cfg = CAATACTConfig(
         input_features=features(),
         output_features=dict(OUTPUTS),
-        **TINY,
+        **TINY_ACT,
         tactile_image_size=(16, 16),
         tactile_patch_size=4,
         reference_mode="image",
@@ -122,11 +122,11 @@ def test_pipeline_without_tactile_is_the_stock_act_pipeline():
     from lerobot.policies.act.processor_act import make_act_pre_post_processors
 
     cfg = CAATACTConfig(
-        input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY, tactile_keys=[]
+        input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY_ACT, tactile_keys=[]
     )
     ours, _ = make_caat_act_pre_post_processors(cfg)
     stock, _ = make_act_pre_post_processors(
-        ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY)
+        ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY_ACT)
     )
     assert [type(s) for s in ours.steps] == [type(s) for s in stock.steps]
 

@@ -33,6 +33,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lerobot_caat.bench.grid import METHODS, Cell, GridConfig
+from lerobot_caat.cli_args import cli_flags
 from lerobot_caat.envs.constants import TACTILE_SENSORS
 
 CELL_FORMAT = 1
@@ -77,11 +78,6 @@ def _write_json_atomic(path: Path, data: dict) -> None:
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(data, indent=1))
     os.replace(tmp, path)
-
-
-def _cli_value(value: object) -> str:
-    """A value as draccus reads it on the command line (JSON for booleans, None and lists)."""
-    return value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
 
 
 def _bin(name: str) -> str:
@@ -145,7 +141,7 @@ class GridRunner:
             f"--seed={c.seed}",
             f"--dataset.repo_id={self.dataset_repo_id(task)}",
             f"--dataset.root={self.dataset_root(task)}",
-            *(f"--env.{k}={_cli_value(v)}" for k, v in self.grid.env.items()),
+            *cli_flags("env", self.grid.env),
         ]
         if c.max_attempts is not None:
             cmd.append(f"--max_attempts={c.max_attempts}")
@@ -177,7 +173,7 @@ class GridRunner:
             # The no-contact image per sensor that lerobot-caat-collect stores with the task's collection.
             folder = self.dataset_root(cell.task) / "meta" / "tactile_reference"
             settings["reference_images"] = [str(folder / f"{sensor}.png") for sensor in TACTILE_SENSORS]
-        overrides = [f"--policy.{k}={_cli_value(v)}" for k, v in settings.items()]
+        overrides = cli_flags("policy", settings)
         episodes = ",".join(str(i) for i in range(cell.demos))
         return [
             _bin("lerobot-train"),
