@@ -140,3 +140,18 @@ def test_image_references_are_each_tasks_collected_no_contact_images(tmp_path):
     assert "--policy.reference_mode=image" in command
     # Starting out of contact, the first frame is a fine reference: no choice needed.
     GridConfig.from_json(_grid(tmp_path, tasks=["InsertTube-v0"], env={"contact_at_start": False}))
+
+
+def test_cli_flags_are_what_draccus_reads():
+    from lerobot_caat.cli_args import cli_flags
+
+    settings = {"pretrained_backbone_weights": None, "tactile_image_size": (16, 16), "use_tactile": False}
+    settings |= {"fusion": "caat", "rho": 0.8, "reference_images": ["a.png", "b.png"]}
+    assert cli_flags("policy", settings) == [
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.tactile_image_size=[16,16]",
+        "--policy.use_tactile=false",
+        "--policy.fusion=caat",
+        "--policy.rho=0.8",
+        '--policy.reference_images=["a.png","b.png"]',
+    ]
