@@ -230,6 +230,13 @@ class CAATConfig:
                 )
 
     @property
+    def tactile_encoder_frozen(self) -> bool:
+        """Whether the tactile encoder is frozen: `freeze_tactile_encoder`, else frozen for "timm" only."""
+        if self.freeze_tactile_encoder is None:
+            return self.tactile_encoder == "timm"
+        return self.freeze_tactile_encoder
+
+    @property
     def tactile_channels(self) -> int:
         """Channel count shared by all tactile sensors."""
         return next(iter(self.tactile_features.values())).shape[0]

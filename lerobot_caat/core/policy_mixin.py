@@ -18,6 +18,7 @@ from torch import Tensor
 
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.contact_detector import contact_loss_and_accuracy
+from lerobot_caat.core.model_card import CARD_TAGS, caat_card_sections, find_eval_results, with_caat_sections
 from lerobot_caat.core.reference import EpisodeReference, EpisodeReferenceCache
 from lerobot_caat.core.tactile_images import check_tactile_frame, tactile_transform
 from lerobot_caat.core.tactile_tokenizer import TactileTokens
@@ -291,6 +292,32 @@ class CAATPolicyMixin:
             yield record
         finally:
             self.record_attention = False
+
+    # ------------------------------------------------------------------------------------------
+    # Hub
+    # ------------------------------------------------------------------------------------------
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg=None,
+        dataset_meta=None,
+    ):
+        """LeRobot's model card (its ``push_model_to_hub`` hook) with CAAT's sections on touch added."""
+        card = super().generate_model_card(
+            dataset_repo_id,
+            model_type,
+            license,
+            [*(tags or []), *CARD_TAGS],
+            cfg=cfg,
+            dataset_meta=dataset_meta,
+        )
+        sections = caat_card_sections(self.config, self.config.repo_id, dataset_meta)
+        results = find_eval_results(getattr(cfg, "output_dir", None))
+        card.text = with_caat_sections(card.text, model_type, sections, results)
+        return card
 
     # ------------------------------------------------------------------------------------------
     # Loading

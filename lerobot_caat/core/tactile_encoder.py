@@ -218,8 +218,7 @@ class TactileEncoder(nn.Module):
                 "(average pooling, as in the paper's 32x32 -> 16x16)."
             )
         self._pool = native != self.token_grid
-        frozen = config.freeze_tactile_encoder
-        self.frozen = (config.tactile_encoder == "timm") if frozen is None else frozen
+        self.frozen = config.tactile_encoder_frozen
         if self.frozen:
             self.backbone.requires_grad_(False)
             self.backbone.eval()

@@ -1,0 +1,110 @@
+"""Run a LeRobot console script in this process, instrumented at two boundaries the tests cannot reach.
+
+    python tests/instrumented_cli.py lerobot-train --policy.type=caat_act ...    # also under torchrun
+
+- ``FAKE_HUB_CACHE=<dir>``: the Hugging Face Hub client is patched where it leaves the machine
+  (``HfApi.create_repo``, ``HfApi.upload_folder``, ``RepoCard.validate``; the Hub is unreachable here).
+  Uploads land in ``<dir>`` in the Hub cache layout (``models--<user>--<name>/refs/main`` and
+  ``snapshots/<commit>/``), so a later ``HF_HUB_CACHE=<dir> HF_HUB_OFFLINE=1 lerobot-eval
+  --policy.path=<user>/<name>`` loads exactly what was uploaded; each upload's file list is appended to
+  ``<dir>/uploads.jsonl``.
+- ``PARAM_DUMP_DIR=<dir>``: when ``lerobot-train`` returns, every process writes the sha256 of each of its
+  policy's parameters to ``<dir>/rank<RANK>.json`` (distributed runs keep a full replica per rank).
+
+Everything else is the real console script's ``main``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import sys
+from importlib.metadata import entry_points
+from pathlib import Path
+
+
+def _patch_hub(cache: Path) -> None:
+    from huggingface_hub import HfApi, RepoCard
+    from huggingface_hub.hf_api import CommitInfo, RepoUrl
+    from huggingface_hub.utils import filter_repo_objects
+
+    def create_repo(self, repo_id: str, *args, **kwargs) -> RepoUrl:
+        return RepoUrl(f"https://huggingface.co/{repo_id}")
+
+    def upload_folder(
+        self, *, repo_id: str, folder_path, allow_patterns=None, ignore_patterns=None, **kwargs
+    ):
+        repo = cache / f"models--{repo_id.replace('/', '--')}"
+        ref = repo / "refs" / "main"
+        # One evolving snapshot: LeRobot pushes model, preprocessor and postprocessor as three commits.
+        commit = ref.read_text() if ref.exists() else hashlib.sha1(repo_id.encode()).hexdigest()
+        snapshot = repo / "snapshots" / commit
+        folder = Path(folder_path)
+        names = [str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()]
+        kept = list(
+            filter_repo_objects(names, allow_patterns=allow_patterns, ignore_patterns=ignore_patterns)
+        )
+        for name in kept:
+            (snapshot / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(folder / name, snapshot / name)
+        ref.parent.mkdir(parents=True, exist_ok=True)
+        ref.write_text(commit)
+        with (cache / "uploads.jsonl").open("a") as f:
+            f.write(json.dumps({"repo_id": repo_id, "files": sorted(kept)}) + "\n")
+        url = f"https://huggingface.co/{repo_id}/commit/{commit}"
+        return CommitInfo(
+            commit_url=url,
+            commit_message=kwargs.get("commit_message") or "",
+            commit_description="",
+            oid=commit,
+        )
+
+    HfApi.create_repo = create_repo
+    HfApi.upload_folder = upload_folder
+    RepoCard.validate = lambda self, repo_type=None: None  # posts the card to the Hub's validator
+
+
+def _dump_parameters_at_exit(folder: Path) -> None:
+    """Capture the policy ``lerobot-train`` builds; after ``main`` returns, write its parameter hashes."""
+    import lerobot.scripts.lerobot_train as train_script
+
+    built = []
+    make_policy = train_script.make_policy
+
+    def capture(*args, **kwargs):
+        built.append(make_policy(*args, **kwargs))
+        return built[-1]
+
+    train_script.make_policy = capture
+
+    def dump() -> None:
+        policy = built[-1]
+        hashes = {
+            name: hashlib.sha256(p.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
+            for name, p in policy.named_parameters()
+        }
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"rank{os.environ.get('RANK', '0')}.json").write_text(json.dumps(hashes, indent=1))
+
+    _after_main.append(dump)
+
+
+_after_main: list = []
+
+
+def main() -> None:
+    name, sys.argv = sys.argv[1], [sys.argv[1], *sys.argv[2:]]
+    if cache := os.environ.get("FAKE_HUB_CACHE"):
+        _patch_hub(Path(cache))
+    if folder := os.environ.get("PARAM_DUMP_DIR"):
+        _dump_parameters_at_exit(Path(folder))
+    (script,) = [e for e in entry_points(group="console_scripts") if e.name == name]
+    script.load()()
+    for step in _after_main:
+        step()
+
+
+if __name__ == "__main__":
+    main()
