@@ -8,8 +8,8 @@
   ``snapshots/<commit>/``), so a later ``HF_HUB_CACHE=<dir> HF_HUB_OFFLINE=1 lerobot-eval
   --policy.path=<user>/<name>`` loads exactly what was uploaded; each upload's file list is appended to
   ``<dir>/uploads.jsonl``.
-- ``PARAM_DUMP_DIR=<dir>``: when ``lerobot-train`` returns, every process writes the sha256 of each of its
-  policy's parameters to ``<dir>/rank<RANK>.json`` (distributed runs keep a full replica per rank).
+- ``PARAM_DUMP_DIR=<dir>``: when ``lerobot-train`` returns, every process writes the sha256 of each tensor of its
+  policy's state dict to ``<dir>/rank<RANK>.json`` (distributed runs keep a full replica per rank).
 
 Everything else is the real console script's ``main``.
 """
@@ -81,9 +81,9 @@ def _dump_parameters_at_exit(folder: Path) -> None:
 
     def dump() -> None:
         policy = built[-1]
-        hashes = {
-            name: hashlib.sha256(p.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
-            for name, p in policy.named_parameters()
+        hashes = {  # parameters and persistent buffers, by the names the checkpoint uses
+            name: hashlib.sha256(t.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
+            for name, t in policy.state_dict().items()
         }
         folder.mkdir(parents=True, exist_ok=True)
         (folder / f"rank{os.environ.get('RANK', '0')}.json").write_text(json.dumps(hashes, indent=1))

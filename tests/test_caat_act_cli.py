@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 import torch
 from caat_test_utils import (
-    BIN,
     CAM_SIZE,
     CAMERA_KEY,
     STATE_DIM,
@@ -89,31 +88,6 @@ def test_lerobot_train_load_act_and_resume(tactile_dataset, tmp_path):
     log = proc.stdout + proc.stderr
     assert re.search(r"step:3 ", log) and not re.search(r"step:1 ", log), log[-3000:]
     assert (out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()
-
-
-def test_torchrun_two_process_ddp(tactile_dataset, tmp_path):
-    """Multi-process training goes through LeRobot's accelerate/DDP path unchanged (CPU, loopback only)."""
-    repo_id, root = tactile_dataset
-    proc = run_cli(
-        "torchrun",
-        "--standalone",
-        "--nproc-per-node=2",
-        str(BIN / "lerobot-train"),
-        "--policy.type=caat_act",
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        f"--output_dir={tmp_path / 'ddp'}",
-        "--steps=2",
-        "--batch_size=2",
-        "--save_freq=2",
-        "--log_freq=1",
-        "--num_workers=0",
-        "--wandb.enable=false",
-        *TINY_ACT_ARGS,
-    )
-    log = proc.stdout + proc.stderr
-    assert "Effective batch size: 2 x 2 = 4" in log, log[-3000:]
-    assert (tmp_path / "ddp" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()
 
 
 def test_lerobot_train_refuses_augmented_tactile_frames(tactile_dataset, tmp_path):
