@@ -18,6 +18,7 @@ from torch import Tensor
 
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.contact_detector import contact_loss_and_accuracy
+from lerobot_caat.core.input_checks import check_inputs, policy_input_specs
 from lerobot_caat.core.model_card import CARD_TAGS, caat_card_sections, find_eval_results, with_caat_sections
 from lerobot_caat.core.reference import EpisodeReference, EpisodeReferenceCache
 from lerobot_caat.core.tactile_images import check_tactile_frame, tactile_transform
@@ -275,6 +276,34 @@ class CAATPolicyMixin:
         metrics["contact_loss"] = loss.item()
         metrics["contact_accuracy"] = accuracy.item()
         return loss, metrics
+
+    # ------------------------------------------------------------------------------------------
+    # Inference-time input checks
+    # ------------------------------------------------------------------------------------------
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """The backbone's ``select_action`` after :meth:`check_inference_inputs`; the chunk prediction it
+        triggers does not check the same batch again."""
+        self.check_inference_inputs(batch)
+        self._inference_inputs_checked = True
+        try:
+            return super().select_action(batch, **kwargs)
+        finally:
+            self._inference_inputs_checked = False
+
+    def check_inference_inputs(self, batch: dict[str, Tensor], history: bool = False) -> None:
+        """Refuse a batch that does not fit the config's inputs, naming the key, before any model work.
+
+        Called by :meth:`select_action` and first thing in each backbone's ``predict_action_chunk`` (not in
+        ``forward``: training batches come from the dataset, and the tactile step checks them).
+        ``history``: the batch may carry an observation-history dim (diffusion's (B, T, ...)); only trailing
+        dims and the batch size are checked then. Costs one host sync (all keys' value checks at once).
+        """
+        if getattr(self, "_inference_inputs_checked", False):
+            return
+        specs = policy_input_specs(self.config, tactile_prepared=TACTILE_PREPARED_KEY in batch)
+        # float32 is what the preprocessor gives; the parameters' dtype is fine too (e.g. a bf16 pipeline).
+        dtypes = tuple(dict.fromkeys((torch.float32, next(self.parameters()).dtype)))
+        check_inputs(batch, specs, batch_dims=None if history else 1, float_dtypes=dtypes)
 
     # ------------------------------------------------------------------------------------------
     # Visualisation

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from lerobot.configs.types import PipelineFeatureType, PolicyFeature
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
     ObservationProcessorStep,
     PolicyAction,
@@ -23,6 +23,7 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from torch import Tensor
 
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
+from lerobot_caat.core.input_checks import InputSpec, camera_rules, check_inputs, input_specs
 from lerobot_caat.core.reference import load_reference_image
 from lerobot_caat.core.tactile_images import check_tactile_frame, prepare_tactile
 
@@ -34,7 +35,11 @@ TACTILE_PROCESSOR_NAME = "caat_tactile_processor"
 class CAATTactileProcessorStep(ObservationProcessorStep):
     """Checks and prepares tactile observations for a CAAT policy.
 
-    - every tactile key must be present, (..., C, H, W) with ``channels`` channels, and finite;
+    - every tactile key must be present, (..., C, H, W) with ``channels`` channels, uint8 or float, and finite;
+    - the policy's other inputs (``input_features``: cameras, state) must be present tensors of a float dtype
+      with the expected trailing dims and one batch size (checked before LeRobot's normaliser, which would
+      broadcast a wrong state length or channel count or fail anonymously, and which adopts an input's
+      dtype for its statistics); other float precisions are cast to float32;
     - frames are resized to ``image_size`` and normalised (``prepare_tactile``);
     - ``reference_mode="key"``: the recorded reference key is prepared the same way and moved to
       ``<tactile key>.reference``; ``"image"``: the stored blank image is. ``"first_frame"`` references
@@ -55,6 +60,11 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
     reference_keys: list[str] | None = None
     # reference_mode="image": image file per tactile key (read once; the pixels are saved as step state).
     reference_images: list[str] | None = None
+    # The policy's non-tactile inputs, key -> {"type": "VISUAL" | "STATE" | "ENV", "shape": [...]}; None (a
+    # checkpoint saved before these checks): only tactile keys are checked.
+    input_features: dict[str, dict[str, Any]] | None = None
+    # A missing camera is allowed (pi0 pads it with a masked blank image), as long as one is left.
+    cameras_optional: bool = False
     _reference_frames: Tensor | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
@@ -70,14 +80,42 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
     def _prepare(self, frame: Tensor) -> Tensor:
         return prepare_tactile(frame, self.image_size, self.normalization)
 
+    def _input_specs(self) -> list[InputSpec]:
+        features = {
+            k: PolicyFeature(type=FeatureType(f["type"]), shape=tuple(f["shape"]))
+            for k, f in (self.input_features or {}).items()
+        }
+        # Camera sizes are the policy's check (backbones differ); raw tactile frames are resized here.
+        tactile_shape = (self.channels, *self.image_size)
+        specs = input_specs(
+            features,
+            self.tactile_keys,
+            tactile_shape,
+            check_camera_size=False,
+            cameras_optional=self.cameras_optional,
+            tactile_raw=True,
+        )
+        return [s for s in specs if s.required or not s.tactile]  # references: checked below, per mode
+
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         present = sorted(k for k in observation if k.startswith("observation."))
-        for i, key in enumerate(self.tactile_keys):
+        for key in self.tactile_keys:
             if key not in observation:
                 raise KeyError(
                     f"tactile key {key!r} is missing from the observation (expected {len(self.tactile_keys)} "
                     f"tactile sensors {self.tactile_keys}); observation has {present}."
                 )
+        specs = self._input_specs()
+        # Structure only (no value reads for cameras/state: this step also runs on every training batch;
+        # the policy checks values at inference). Any number of leading dims (training batches carry history).
+        check_inputs(
+            observation, specs, batch_dims=None, float_dtypes=None, check_values=False, where="observation"
+        )
+        for spec in specs:
+            value = observation.get(spec.key)
+            if isinstance(value, Tensor) and value.is_floating_point() and value.dtype != torch.float32:
+                observation[spec.key] = value.float()  # float16/64 in, float32 out: what the policy expects
+        for i, key in enumerate(self.tactile_keys):
             frame = observation[key]
             check_tactile_frame(key, frame, self.channels)
             observation[key] = self._prepare(frame)
@@ -112,6 +150,8 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
             "reference_mode": self.reference_mode,
             "reference_keys": self.reference_keys,
             "reference_images": self.reference_images,
+            "input_features": self.input_features,
+            "cameras_optional": self.cameras_optional,
         }
 
     def state_dict(self) -> dict[str, Tensor]:
@@ -134,6 +174,7 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
 
 def make_tactile_processor_step(config) -> CAATTactileProcessorStep:
     """The tactile step for a CAAT config (any backbone)."""
+    checked = (FeatureType.VISUAL, FeatureType.STATE, FeatureType.ENV)
     return CAATTactileProcessorStep(
         tactile_keys=config.tactile_sensor_keys,
         channels=config.tactile_channels,
@@ -142,6 +183,12 @@ def make_tactile_processor_step(config) -> CAATTactileProcessorStep:
         reference_mode=config.reference_mode,
         reference_keys=list(config.reference_keys) if config.reference_keys else None,
         reference_images=list(config.reference_images) if config.reference_images else None,
+        input_features={
+            k: {"type": ft.type.value, "shape": list(ft.shape)}
+            for k, ft in config.input_features.items()
+            if ft.type in checked
+        },
+        cameras_optional=camera_rules(config)[1],
     )
 
 

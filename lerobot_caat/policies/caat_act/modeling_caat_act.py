@@ -299,6 +299,7 @@ class CAATACTPolicy(CAATPolicyMixin, ACTPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor]) -> Tensor:
+        self.check_inference_inputs(batch)
         if not self.config.has_tactile:
             return super().predict_action_chunk(batch)
         with self.tactile_handoff(batch):

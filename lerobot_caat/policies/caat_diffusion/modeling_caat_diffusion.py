@@ -556,6 +556,7 @@ class CAATDiffusionPolicy(CAATPolicyMixin, DiffusionPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """Action chunk (B, n_action_steps, A) from the queues (online) or from a batch with history (offline)."""
+        self.check_inference_inputs(batch, history=True)
         if not self.config.has_tactile:
             return super().predict_action_chunk(batch, noise=noise)
         batch = self.ensure_tactile_prepared(batch)

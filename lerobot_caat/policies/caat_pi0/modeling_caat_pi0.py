@@ -586,6 +586,7 @@ class CAATPI0Policy(CAATPolicyMixin, PI0Policy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        self.check_inference_inputs(batch)
         if not self.config.has_tactile:
             return super().predict_action_chunk(batch, **kwargs)
         with self.tactile_handoff(batch):
