@@ -8,6 +8,7 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import json  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 from caat_test_utils import TINY_ACT_ARGS, run_cli  # noqa: E402
 
@@ -22,18 +23,23 @@ ENV_ARGS = [
 ]
 
 
-def test_collect_train_eval(tmp_path):
-    data = tmp_path / "data"
-    collect_out = run_cli(
+def collect_lift_demos(root: Path, repo_id: str = "local/lift_tiny"):
+    """Two scripted LiftBottle-v0 demos at the small sizes of ``ENV_ARGS``, with the real collector."""
+    return run_cli(
         "lerobot-caat-collect",
         "--env.task=LiftBottle-v0",
         "--num_episodes=2",
         "--seed=0",
         "--num_workers=1",
-        "--dataset.repo_id=local/lift_tiny",
-        f"--dataset.root={data}",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
         *ENV_ARGS[2:6],
     )
+
+
+def test_collect_train_eval(tmp_path):
+    data = tmp_path / "data"
+    collect_out = collect_lift_demos(data)
     out = tmp_path / "train"
     run_cli(
         "lerobot-train",

@@ -12,9 +12,9 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from caat_test_utils import BIN, TACTILE_KEYS, TINY_ACT_ARGS, run_cli
+from caat_test_utils import BIN, TACTILE_KEYS, TINY_ACT_ARGS
 from test_caat_act import make_policy
-from test_eval_env import ENV_ARGS
+from test_eval_env import ENV_ARGS, collect_lift_demos
 
 from lerobot_caat.core.model_card import CITATION
 
@@ -90,16 +90,7 @@ def _instrumented(name: str, *args: str, env: dict) -> subprocess.CompletedProce
 @pytest.mark.timeout(600)
 def test_push_to_hub_uploads_model_processors_and_card_then_lerobot_eval_loads_the_repo_id(tmp_path):
     data, hub = tmp_path / "data", tmp_path / "hub"
-    run_cli(
-        "lerobot-caat-collect",
-        "--env.task=LiftBottle-v0",
-        "--num_episodes=2",
-        "--seed=0",
-        "--num_workers=1",
-        "--dataset.repo_id=local/lift_tiny",
-        f"--dataset.root={data}",
-        *ENV_ARGS[2:6],
-    )
+    collect_lift_demos(data)
     train_args = [
         "--policy.type=caat_act",
         "--dataset.repo_id=local/lift_tiny",
