@@ -199,8 +199,8 @@ def test_dropping_masked_tactile_tokens_is_exact(fusion, contact):
 def test_zeroed_tactile_tokens_stay_keys(fusion):
     """Paper form: masked tokens are zeros at their positions and keep their key slots and weights."""
     torch.manual_seed(0)
-    policy = CAATDiffusionPolicy(tiny_config(fusion=fusion, num_train_timesteps=4)).eval()
-    assert policy.config.masked_tactile_tokens == "zero"
+    config = tiny_config(fusion=fusion, num_train_timesteps=4, masked_tactile_tokens="zero")
+    policy = CAATDiffusionPolicy(config).eval()
     batch = {k: v for k, v in model_batch(3).items() if not k.startswith("action")}
     for key in TACTILE_KEYS:
         batch[f"{key}.reference"] = batch[key].clone()  # nothing changed: every tactile token masked

@@ -53,7 +53,7 @@ def test_card_names_the_touch_settings_and_the_evaluation_the_run_has(tmp_path, 
         assert f"| `{key}` | `(3, 16, 16)` |" in text
     assert "`reference_mode=first_frame`" in text and "first tactile frame of each episode" in text
     assert "`numerical` contact scaling (gamma_v, gamma_tau) = (0.7, 0.3) before contact, (0.3, 0.7)" in text
-    assert "cosine similarity >= 0.8" in text and "`masked_tactile_tokens=zero`" in text
+    assert "cosine similarity >= 0.8" in text and "`masked_tactile_tokens=drop`" in text
     assert "patch encoder (patch 4, width 16), trained with the policy" in text
     assert "| `eval/lift/eval_info.json` | 200 | 61.5% |" in text
     assert f"lerobot-eval --policy.path={REPO_ID} --env.type=<your env>" in text

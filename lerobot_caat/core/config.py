@@ -27,6 +27,13 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
         raise ValueError(f"`{name}` must be one of {list(choices)}, got {value!r}.")
 
 
+def tactile_encoder_frozen(config) -> bool:
+    """`freeze_tactile_encoder` of a CAAT config, else frozen for "timm" (the paper) and trained for "patch"."""
+    if config.freeze_tactile_encoder is None:
+        return config.tactile_encoder == "timm"
+    return config.freeze_tactile_encoder
+
+
 @dataclass
 class CAATConfig:
     """Contact-Aware Attention scaling and Tactile masking (CAAT) settings.
@@ -76,10 +83,11 @@ class CAATConfig:
     tactile_masking: bool = True
     # rho: similarity at or above which a tactile token counts as unchanged background.
     mask_threshold: float = 0.8
-    # What a masked token becomes. "zero" (paper: x~ = M * x): zeroed, it stays in the sequence with its
-    # position, as a key of self-attention and of the tactile readout. "drop": zeroed and ignored as an
-    # attention key, so before contact the tactile readout is exactly zero.
-    masked_tactile_tokens: str = "zero"
+    # What a masked token becomes. "drop": zeroed and ignored as an attention key, so before contact the
+    # tactile readout is exactly zero. "zero" (paper: x~ = M * x; the paper presets): zeroed, it stays in the
+    # sequence with its position, as a key of self-attention and of the tactile readout. Default "drop":
+    # measured 4-5 points better over 2 seeds (docs/results.md, pilot_masking).
+    masked_tactile_tokens: str = "drop"
 
     # --- Contact detector ---
     # Per-frame contact label key (per sensor or per frame); never a model input, never normalised.
@@ -231,10 +239,8 @@ class CAATConfig:
 
     @property
     def tactile_encoder_frozen(self) -> bool:
-        """Whether the tactile encoder is frozen: `freeze_tactile_encoder`, else frozen for "timm" only."""
-        if self.freeze_tactile_encoder is None:
-            return self.tactile_encoder == "timm"
-        return self.freeze_tactile_encoder
+        """Whether the tactile encoder is frozen (:func:`tactile_encoder_frozen`)."""
+        return tactile_encoder_frozen(self)
 
     @property
     def tactile_channels(self) -> int:

@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
+from lerobot_caat.core.config import tactile_encoder_frozen
+
 logger = logging.getLogger(__name__)
 
 _WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin", "open_clip_pytorch_model.bin")
@@ -218,7 +220,7 @@ class TactileEncoder(nn.Module):
                 "(average pooling, as in the paper's 32x32 -> 16x16)."
             )
         self._pool = native != self.token_grid
-        self.frozen = config.tactile_encoder_frozen
+        self.frozen = tactile_encoder_frozen(config)
         if self.frozen:
             self.backbone.requires_grad_(False)
             self.backbone.eval()
