@@ -253,6 +253,7 @@ class CaatTactileEnv(gym.Env):
         render_mode: str | None = "rgb_array",
         visualization_height: int = 256,
         visualization_width: int = 256,
+        render_tactile: bool = False,
     ) -> None:
 
         self.task_name = task
@@ -268,6 +269,9 @@ class CaatTactileEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r} is invalid: valid values are ['rgb_array', None].")
         self.render_mode = render_mode
+        # render(): the scene alone (False, the plain gym frame) or the scene with a side panel of the two
+        # tactile images and the pads' contact state (True; LeRobot's env config turns it on for eval videos).
+        self.render_tactile = bool(render_tactile)
         self.contact_at_start_default = contact_at_start
         self.noise_std = float(tactile_noise_std)
         self.drift_std = float(tactile_drift_std)
@@ -289,6 +293,8 @@ class CaatTactileEnv(gym.Env):
         self.pads = [PadReading(), PadReading()]
         self.step_count = 0
         self.contact_at_start = False
+        # The tactile images of the last observation, so render() shows what the policy was given.
+        self._last_tactile: dict[str, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ construction steps
     def _build_model(self) -> None:
@@ -478,7 +484,8 @@ class CaatTactileEnv(gym.Env):
         return self._renderer.render().copy()
 
     def _obs(self) -> dict[str, Any]:
-        pixels = {"front": self._camera(), **self._tactile_images()}
+        self._last_tactile = self._tactile_images()
+        pixels = {"front": self._camera(), **self._last_tactile}
         state = np.concatenate([self.hand_pos, [self.hand_yaw], self.finger_closure, [self.grip_command]])
         return {"pixels": pixels, "agent_pos": state.astype(np.float32)}
 
@@ -549,10 +556,38 @@ class CaatTactileEnv(gym.Env):
         return info
 
     def render(self) -> np.ndarray:
+        """RGB frame (uint8 HWC): the front camera at the visualisation size; with ``render_tactile`` the two
+        tactile images of the last observation and the pads' contact state in a panel on the right
+        (``visualization_height`` x ``visualization_width + visualization_height // 2``)."""
         if self._vis_renderer is None:
             self._vis_renderer = mujoco.Renderer(self.model, self.vis_h, self.vis_w)
         self._vis_renderer.update_scene(self.data, camera=self._cam_id)
-        return self._vis_renderer.render().copy()
+        scene = self._vis_renderer.render().copy()
+        if not self.render_tactile:
+            return scene
+        return np.concatenate([scene, self._tactile_panel()], axis=1)
+
+    def _tactile_panel(self) -> np.ndarray:
+        """(vis_h, vis_h // 2, 3): left pad above right pad, each framed green while in contact."""
+        side = self.vis_h // 2
+        tiles = []
+        for k, s in enumerate(TACTILE_SENSORS):
+            frames = self._last_tactile or self.tactile_reference()
+            tile = cv2.resize(frames[s], (side, side), interpolation=cv2.INTER_NEAREST)
+            contact = self.pads[k].contact
+            colour = (40, 220, 60) if contact else (110, 110, 110)
+            border = max(2, side // 32)
+            cv2.rectangle(tile, (0, 0), (side - 1, side - 1), colour, border)
+            label = f"{s.split('_')[-1][0].upper()}: {'contact' if contact else 'free'}"
+            scale = max(0.3, side / 320)
+            org = (border + 2, side - border - 3)
+            cv2.putText(tile, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+            cv2.putText(tile, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+            tiles.append(tile)
+        panel = np.concatenate(tiles, axis=0)
+        if panel.shape[0] < self.vis_h:  # odd visualisation height
+            panel = np.pad(panel, ((0, self.vis_h - panel.shape[0]), (0, 0), (0, 0)))
+        return panel
 
     def close(self) -> None:
         for r in (self._renderer, self._vis_renderer):

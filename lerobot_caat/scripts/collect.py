@@ -258,6 +258,8 @@ def _staging_signature(cfg: CollectConfig) -> dict:
     env = asdict(cfg.env)
     env.pop("features", None)
     env.pop("features_map", None)
+    # Only changes render() (eval videos), never the recorded data; collections made before it existed match.
+    env.pop("render_tactile", None)
     return {"version": STAGING_VERSION, "env": env, "seed": cfg.seed, "touch_blind": cfg.expert_touch_blind}
 
 
