@@ -1,0 +1,153 @@
+"""Choose `lerobot-caat-label-contact`'s default threshold on the suite's demos, where the true labels are known.
+
+    python benchmarks/choose_contact_threshold.py --json outputs/contact_labels/threshold.json \\
+        --datasets outputs/bench/data/LiftBottle-v0_150ep_seed0 outputs/contact_labels/data/{InsertTube-v0,InsertTube-v0-nocontactstart,PutBottleInShelf-v0}_150ep_seed0
+
+For every dataset (a `lerobot-caat-collect` collection with the true `observation.contact`), every score
+(`changed_fraction`, `mean_abs`) and every reference (`first_frame`: the episode's first frame; `image`: the
+collector's `meta/tactile_reference/<sensor>.png`), the threshold with the best per-sensor accuracy on
+episodes 0..99 is found (the middle of the widest gap among equally good ones; "n/a" when a task's labels are all one class), and
+accuracy / precision / recall are reported on the held-out episodes 100..149, at that threshold and at the
+suite threshold: the one found on the training episodes of all datasets together, each with the reference
+that fits it (`image` for a task whose demos start in contact, else `first_frame`). The command's default
+(`DEFAULT_THRESHOLD` in `lerobot_caat/scripts/label_contact.py`) is the changed_fraction value, rounded.
+Prints Markdown tables (paste them into docs/contact_labels.md); `--json` also writes the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lerobot_caat.datasets.contact_labels import (
+    ContactScoreConfig,
+    best_threshold,
+    binary_metrics,
+    contact_score,
+    load_reference_images,
+)
+from lerobot_caat.pretrain.data import TactileDatasetsConfig, load_tactile_frames
+from lerobot_caat.scripts.label_contact import DEFAULT_THRESHOLD
+
+TRAIN_EPISODES, HELD_OUT = range(0, 100), range(100, 150)
+
+
+def _scores(frames, reference: torch.Tensor, cfg: ContactScoreConfig, chunk: int = 512) -> np.ndarray:
+    out = []
+    for i in range(0, len(frames.frames), chunk):
+        idx = torch.arange(i, min(i + chunk, len(frames.frames)))
+        ref = reference[idx] if reference.ndim == 5 else reference.expand(len(idx), *reference.shape)
+        out.append(contact_score(frames.frames[idx], ref, cfg))
+    return torch.cat(out).numpy()
+
+
+def _fmt(m: dict) -> str:
+    return f"{m['accuracy']:.4f} | {m['precision']:.4f} | {m['recall']:.4f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--datasets", nargs="+", required=True, help="roots of lerobot-caat-collect datasets")
+    ap.add_argument("--score", default=ContactScoreConfig.score, help="the score the default is chosen for")
+    ap.add_argument("--pixel_epsilon", type=float, default=ContactScoreConfig.pixel_epsilon)
+    ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    # (task, score, reference) -> train/held-out scores and truths; which reference fits each task.
+    runs: dict[tuple[str, str, str], dict] = {}
+    fitting: dict[str, str] = {}
+    for root in map(Path, args.datasets):
+        task = root.name.split("_")[0]
+        frames = load_tactile_frames(
+            TactileDatasetsConfig(
+                repo_ids=[f"local/{root.name}"], roots=[str(root)], val_fraction=1 / 3, num_workers=1
+            )
+        )
+        ep = frames.episode.numpy()
+        if ep.max() + 1 != 150:
+            raise ValueError(
+                f"{root}: expected 150 episodes (0..99 train, 100..149 held out), got {ep.max() + 1}."
+            )
+        truth = frames.labels.numpy() > 0.5
+        starts_in_contact = bool(truth[np.r_[0, np.nonzero(np.diff(ep))[0] + 1]].any())
+        fitting[task] = "image" if starts_in_contact else "first_frame"
+        ref_files = [
+            str(root / "meta" / "tactile_reference" / f"{k.rsplit('.', 1)[-1]}.png") for k in frames.keys
+        ]
+        references = {
+            "first_frame": frames.references[frames.episode],
+            "image": load_reference_images(ref_files, frames.keys),
+        }
+        train, held = np.isin(ep, TRAIN_EPISODES), np.isin(ep, HELD_OUT)
+        for score in ("changed_fraction", "mean_abs"):
+            cfg = ContactScoreConfig(score=score, pixel_epsilon=args.pixel_epsilon)
+            for ref_name, reference in references.items():
+                s = _scores(frames, reference, cfg)
+                runs[(task, score, ref_name)] = {
+                    "train": (s[train], truth[train]),
+                    "held": (s[held], truth[held]),
+                    "contact_rate": float(truth.mean()),
+                }
+    # The default: one threshold per score, on the training episodes of every task with its fitting reference.
+    defaults = {}
+    for score in ("changed_fraction", "mean_abs"):
+        keys = [k for k in runs if k[1] == score and k[2] == fitting[k[0]]]
+        defaults[score] = best_threshold(
+            np.concatenate([runs[k]["train"][0] for k in keys]),
+            np.concatenate([runs[k]["train"][1] for k in keys]),
+        )
+    # The command's default is the changed_fraction sweep's value, rounded; mean_abs keeps its sweep value.
+    applied = {"changed_fraction": DEFAULT_THRESHOLD, "mean_abs": defaults["mean_abs"][0]}
+    header = (
+        "| task (contact rate) | score | reference | own threshold (eps 0-99) | acc | prec | recall "
+        "| suite threshold | acc | prec | recall | no-contact max / contact min score |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|"
+    )
+    rows, results = [], {}
+    for (task, score, ref_name), r in runs.items():
+        s_tr, t_tr = r["train"]
+        s_h, t_h = r["held"]
+        one_class = t_tr.all() or not t_tr.any()
+        thr, _ = best_threshold(s_tr, t_tr)
+        own = binary_metrics(s_h > thr, t_h)
+        at_default = binary_metrics(s_h > applied[score], t_h)
+        gap = (
+            f"{s_h[~t_h].max() if (~t_h).any() else float('nan'):.4f} / "
+            f"{s_h[t_h].min() if t_h.any() else float('nan'):.4f}"
+        )
+        mark = " (fits)" if ref_name == fitting[task] else ""
+        own_cell = "n/a (one class)" if one_class else f"{thr:.4g}"
+        own_metrics = "n/a | n/a | n/a" if one_class else _fmt(own)
+        rows.append(
+            f"| {task} ({r['contact_rate']:.2f}) | {score} | {ref_name}{mark} | {own_cell} | {own_metrics} "
+            f"| {applied[score]:.4g} | {_fmt(at_default)} | {gap} |"
+        )
+        results[f"{task}/{score}/{ref_name}"] = {
+            "own_threshold": None if one_class else thr,
+            "own": own,
+            "suite_threshold": applied[score],
+            "at_suite_threshold": at_default,
+            "held_out_sensor_frames": int(t_h.size),
+        }
+    stamp = f"{platform.node()} ({platform.processor() or platform.machine()}), {datetime.date.today()}"
+    print(
+        f"\n{stamp}, {time.perf_counter() - t0:.0f} s. Suite thresholds (all tasks' episodes 0-99, fitting "
+        "reference): " + ", ".join(f"{k} {v[0]:.4g} (train accuracy {v[1]:.4f})" for k, v in defaults.items())
+    )
+    print(f"\n{header}")
+    print("\n".join(rows))
+    if args.json:
+        args.json.write_text(
+            json.dumps({"suite_thresholds": defaults, "results": results, "machine": stamp}, indent=2)
+        )
+
+
+if __name__ == "__main__":
+    main()

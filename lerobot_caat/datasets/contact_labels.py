@@ -1,0 +1,290 @@
+"""Contact labels derived from tactile images: a score on |T_t - T_ref|, a threshold, a new dataset.
+
+The score of a frame and sensor is the **fraction of gel pixels that changed**: both frames go through the
+policy's tactile transform (:func:`~lerobot_caat.core.tactile_images.prepare_tactile`, resize to
+``tactile_image_size``; measured in [0, 1] pixel units, before the fixed ``symmetric`` map, which would
+only double the differences), the absolute difference is averaged over the colour channels, and the score
+is the fraction of pixels where it exceeds ``pixel_epsilon``. Sensor noise and slow illumination drift move
+a pixel by a few levels and almost never cross epsilon, so out of contact the score is ~0 whatever the
+noise; a contact patch changes many pixels by far more than epsilon. A mean absolute difference (``score=
+mean_abs``) is offered for comparison: it adds noise over the whole gel and dilutes a small patch.
+
+:func:`write_labelled_dataset` copies a LeRobotDataset v3 to a new root and adds (or replaces) the label
+column in its data files, its feature spec and its statistics; the source is only read.
+"""
+
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lerobot_caat.core.tactile_images import prepare_tactile
+
+SCORES = ("changed_fraction", "mean_abs")
+# Written into the new dataset: how its labels were made.
+LABEL_RECORD = "meta/caat_label_contact.json"
+
+
+@dataclass
+class ContactScoreConfig:
+    """How a (frame, reference) pair becomes a contact score."""
+
+    # "changed_fraction": fraction of pixels whose channel-mean |T_t - T_ref| exceeds `pixel_epsilon`;
+    # "mean_abs": mean |T_t - T_ref| over pixels and channels.
+    score: str = "changed_fraction"
+    # Per-pixel change (in [0, 1] units, 0.06 ~ 15 of 255 levels) that counts as changed: above the suite's
+    # sensor noise (std 2 levels) plus illumination drift (<= 4 levels), far below a contact (> 40 levels).
+    pixel_epsilon: float = 0.06
+    # (height, width) frames are resized to, as the policy's `tactile_image_size`.
+    tactile_image_size: tuple[int, int] = (64, 64)
+
+    def validate(self) -> None:
+        if self.score not in SCORES:
+            raise ValueError(f"`score={self.score}` is not one of {SCORES}.")
+        if not 0.0 < self.pixel_epsilon < 1.0:
+            raise ValueError(f"`pixel_epsilon={self.pixel_epsilon}` must be in (0, 1) ([0, 1] pixel units).")
+
+
+def contact_score(frames: Tensor, reference: Tensor, cfg: ContactScoreConfig) -> Tensor:
+    """(..., C, H, W) frames and references (uint8 or float in [0, 1]) -> (...) scores."""
+    size = tuple(cfg.tactile_image_size)
+    diff = (prepare_tactile(frames, size, "none") - prepare_tactile(reference, size, "none")).abs()
+    per_pixel = diff.mean(dim=-3)
+    if cfg.score == "mean_abs":
+        return per_pixel.mean(dim=(-2, -1))
+    return (per_pixel > cfg.pixel_epsilon).float().mean(dim=(-2, -1))
+
+
+def load_reference_images(paths: list[str], keys: list[str]) -> Tensor:
+    """(S, 3, H, W) uint8 no-contact references from image files, one per tactile key."""
+    import cv2
+
+    if len(paths) != len(keys):
+        raise ValueError(f"`reference_images` must list one image per tactile key {keys}, got {paths}.")
+    images = []
+    for path, key in zip(paths, keys, strict=True):
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FileNotFoundError(f"reference image {path!r} (for {key}) is missing or not an image.")
+        images.append(torch.from_numpy(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)).permute(2, 0, 1))
+    shapes = {tuple(i.shape) for i in images}
+    if len(shapes) != 1:
+        # Each goes through the resize anyway; stack them at the first one's size.
+        images = [
+            prepare_tactile(i, images[0].shape[-2:], "none").mul(255).round().to(torch.uint8) for i in images
+        ]
+    return torch.stack(images)
+
+
+def tactile_keys_of(meta, wanted: list[str] | None) -> list[str]:
+    """The dataset's tactile keys: ``wanted``, or every visual key whose name contains "tactile"."""
+    visual = [k for k, ft in meta.features.items() if ft["dtype"] in ("image", "video")]
+    keys = [k for k in visual if "tactile" in k] if wanted is None else list(wanted)
+    missing = [k for k in keys if k not in visual]
+    if missing:
+        raise KeyError(
+            f"tactile keys {missing} are not image/video features of the dataset (it has {visual})."
+        )
+    if not keys:
+        raise ValueError(
+            f"no visual key contains 'tactile' (images: {visual}); name the sensors with "
+            "`--tactile_keys='[observation.images.<name>, ...]'`."
+        )
+    return keys
+
+
+@dataclass
+class ScoredFrames:
+    """Per-frame scores of a dataset, in dataset index order."""
+
+    # (N, S) contact scores.
+    scores: np.ndarray
+    # (N,) episode index of each frame.
+    episode: np.ndarray
+    # (N, L) existing labels read from `label_key` (None when the dataset has none).
+    labels: np.ndarray | None
+    # Tactile keys, in sensor order.
+    keys: list[str] = field(default_factory=list)
+
+
+def score_dataset(
+    repo_id: str,
+    root: str | Path | None,
+    cfg: ContactScoreConfig,
+    tactile_keys: list[str] | None = None,
+    reference_images: list[str] | None = None,
+    label_key: str | None = None,
+    batch_size: int = 64,
+    num_workers: int = 0,
+    progress: bool = True,
+) -> ScoredFrames:
+    """Score every frame; the reference is its episode's first frame, or the ``reference_images``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    cfg.validate()
+    ds = LeRobotDataset(repo_id, root=root)
+    keys = tactile_keys_of(ds.meta, tactile_keys)
+    fixed = load_reference_images(reference_images, keys) if reference_images else None
+    has_labels = label_key is not None and label_key in ds.meta.features
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=num_workers)
+    scores, episodes, labels, indices = [], [], [], []
+    first: dict[int, Tensor] = {}
+    for batch in tqdm(loader, desc=f"scoring {repo_id}", unit="batch", disable=not progress):
+        frames = torch.stack([batch[k] for k in keys], dim=1)  # (B, S, C, H, W) float in [0, 1]
+        ep = batch["episode_index"].reshape(-1)
+        if fixed is not None:
+            ref = fixed.unsqueeze(0).float().div(255.0)
+            ref = ref.expand(frames.shape[0], *ref.shape[1:])
+        else:
+            # Batches are in dataset order, so each episode's first frame comes before its other frames.
+            fi = batch["frame_index"].reshape(-1)
+            for i in torch.nonzero(fi == 0).flatten().tolist():
+                first[int(ep[i])] = frames[i]
+            missing = sorted({int(e) for e in ep.tolist()} - set(first))
+            if missing:
+                raise ValueError(f"episodes {missing} have no frame_index 0: cannot take their first frame.")
+            ref = torch.stack([first[int(e)] for e in ep.tolist()])
+        scores.append(contact_score(frames, ref, cfg))
+        episodes.append(ep)
+        indices.append(batch["index"].reshape(-1))
+        if has_labels:
+            labels.append(batch[label_key].float().reshape(frames.shape[0], -1))
+    index = torch.cat(indices).numpy()
+    if not np.array_equal(index, np.arange(len(index))):
+        raise ValueError(
+            "the dataset's `index` column is not 0..N-1 in order: rewrite it with LeRobot first."
+        )
+    return ScoredFrames(
+        scores=torch.cat(scores).numpy(),
+        episode=torch.cat(episodes).numpy(),
+        labels=torch.cat(labels).numpy() if has_labels else None,
+        keys=keys,
+    )
+
+
+def binary_metrics(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Accuracy, precision, recall (contact = positive) and counts of two same-shape boolean arrays."""
+    p, t = np.asarray(predicted, bool).ravel(), np.asarray(truth, bool).ravel()
+    tp, fp, fn = int((p & t).sum()), int((p & ~t).sum()), int((~p & t).sum())
+    return {
+        "accuracy": float((p == t).mean()) if p.size else float("nan"),
+        "precision": tp / (tp + fp) if tp + fp else float("nan"),
+        "recall": tp / (tp + fn) if tp + fn else float("nan"),
+        "frames": int(p.size),
+        "positives": int(t.sum()),
+    }
+
+
+def compare_labels(derived: np.ndarray, existing: np.ndarray, keys: list[str]) -> dict[str, dict[str, float]]:
+    """Agreement of derived (N, S) labels with existing ones: per sensor when they are (N, S), and per
+    frame (contact on any sensor)."""
+    out = {}
+    d, e = derived > 0.5, existing > 0.5
+    if e.shape[1] == d.shape[1]:
+        for i, k in enumerate(keys):
+            out[k] = binary_metrics(d[:, i], e[:, i])
+    out["any sensor"] = binary_metrics(d.any(axis=1), e.any(axis=1))
+    return out
+
+
+def best_threshold(scores: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """The threshold (predict contact when score > threshold) with the best accuracy; among equally good
+    ones, the one farthest from any score (the middle of the widest gap). Returns (threshold, accuracy)."""
+    s, t = np.asarray(scores, np.float64).ravel(), np.asarray(truth, bool).ravel()
+    order = np.argsort(s, kind="stable")
+    s, t = s[order], t[order]
+    # Candidate k sits between s[k-1] and s[k]: frames 0..k-1 predicted "no contact", k..n-1 "contact".
+    cuts = np.nonzero(np.diff(s) > 0)[0] + 1
+    cuts = np.concatenate([[0], cuts, [len(s)]])
+    neg_below = np.concatenate([[0], np.cumsum(~t)])[cuts]
+    pos_above = t.sum() - np.concatenate([[0], np.cumsum(t)])[cuts]
+    acc = (neg_below + pos_above) / len(s)
+    lo = np.where(cuts > 0, s[np.maximum(cuts - 1, 0)], s[0] - 1.0)
+    hi = np.where(cuts < len(s), s[np.minimum(cuts, len(s) - 1)], s[-1] + 1.0)
+    best = np.nonzero(acc >= acc.max() - 1e-12)[0]
+    k = best[np.argmax((hi - lo)[best])]
+    return float((lo[k] + hi[k]) / 2.0), float(acc[k])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Writing the new dataset
+# ---------------------------------------------------------------------------------------------------------
+def _episode_stats(values: np.ndarray, feature: dict) -> dict[str, np.ndarray]:
+    from lerobot.datasets.compute_stats import compute_episode_stats
+
+    return compute_episode_stats({"x": values}, {"x": feature})["x"]
+
+
+def write_labelled_dataset(
+    src_root: Path, dst_root: Path, label_key: str, labels: np.ndarray, names: list[str], record: dict
+) -> None:
+    """Copy the dataset at ``src_root`` to ``dst_root`` with ``label_key`` = ``labels`` ((N, S) float32,
+    dataset index order) added or replaced: data files, feature spec, per-episode and global statistics.
+    Everything else is copied byte for byte. Written to ``<dst_root>.tmp`` first, then renamed."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets.compute_stats import aggregate_stats
+    from lerobot.datasets.feature_utils import get_hf_features_from_features
+
+    src_root, dst_root = Path(src_root).resolve(), Path(dst_root).resolve()
+    tmp = dst_root.with_name(dst_root.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src_root, tmp)
+    try:
+        info_path = tmp / "meta" / "info.json"
+        info = json.loads(info_path.read_text())
+        feature = {"dtype": "float32", "shape": [labels.shape[1]], "names": list(names)}
+        info["features"][label_key] = feature  # replaced in place, or appended
+        info_path.write_text(json.dumps(info, indent=4, ensure_ascii=False))
+        features = {k: {**v, "shape": tuple(v["shape"])} for k, v in info["features"].items()}
+        schema = get_hf_features_from_features(features).arrow_schema
+        labels = labels.astype(np.float32)
+        column_type = pa.list_(pa.float32(), labels.shape[1])
+        for path in sorted((tmp / "data").glob("*/*.parquet")):
+            table = pq.read_table(path)
+            rows = table.column("index").to_numpy()
+            column = pa.FixedSizeListArray.from_arrays(
+                pa.array(labels[rows].ravel(), pa.float32()), type=column_type
+            )
+            if label_key in table.column_names:
+                table = table.set_column(table.column_names.index(label_key), label_key, column)
+            else:
+                table = table.append_column(label_key, column)
+            table = table.select(schema.names).cast(schema)
+            pq.write_table(table, path, compression="snappy", use_dictionary=True)
+        # Per-episode statistics live in the episodes metadata; global ones in stats.json.
+        ep_stats = []
+        for path in sorted((tmp / "meta" / "episodes").glob("*/*.parquet")):
+            table = pq.read_table(path)
+            starts = table.column("dataset_from_index").to_numpy()
+            stops = table.column("dataset_to_index").to_numpy()
+            stats = [_episode_stats(labels[a:b], feature) for a, b in zip(starts, stops, strict=True)]
+            ep_stats += stats
+            for name in stats[0]:
+                col = f"stats/{label_key}/{name}"
+                kind = pa.int64() if name == "count" else pa.float64()
+                values = pa.array([np.asarray(s[name]).ravel().tolist() for s in stats], pa.list_(kind))
+                if col in table.column_names:
+                    values = values.cast(table.schema.field(col).type)
+                    table = table.set_column(table.column_names.index(col), col, values)
+                else:
+                    table = table.append_column(col, values)
+            pq.write_table(table, path, compression="snappy", use_dictionary=True)
+        stats_path = tmp / "meta" / "stats.json"
+        if stats_path.exists():
+            all_stats = json.loads(stats_path.read_text())
+            agg = aggregate_stats([{label_key: s} for s in ep_stats])[label_key]
+            all_stats[label_key] = {k: np.asarray(v).tolist() for k, v in agg.items()}
+            stats_path.write_text(json.dumps(all_stats, indent=4))
+        (tmp / LABEL_RECORD).write_text(json.dumps(record, indent=2, sort_keys=True))
+        if dst_root.exists():
+            shutil.rmtree(dst_root)
+        tmp.rename(dst_root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

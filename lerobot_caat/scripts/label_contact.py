@@ -1,0 +1,166 @@
+"""Derive per-sensor contact labels from tactile images and write them into a NEW LeRobot dataset.
+
+Example::
+
+    lerobot-caat-label-contact --dataset.repo_id=local/my_data --dataset.root=outputs/data/my_data \\
+        --output.repo_id=local/my_data_labelled --output.root=outputs/data/my_data_labelled
+
+Per frame and sensor the score is the fraction of gel pixels that changed against the no-contact reference
+(the episode's first frame, or ``--reference_images=[left.png,right.png]``), measured after the policy's
+tactile transform (:mod:`lerobot_caat.datasets.contact_labels`); ``observation.contact`` (S,) float32 =
+``score > --threshold``. The default threshold was chosen on this project's tactile task suite, where the
+true labels are known (``benchmarks/choose_contact_threshold.py``, ``docs/contact_labels.md``). The new
+dataset is the source copied byte for byte except for the label column and its statistics; the source is
+only read. ``--evaluate_against=<key>`` reports the agreement with labels the source already has.
+"""
+
+import json
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from lerobot.configs import parser
+
+from lerobot_caat.datasets.contact_labels import (
+    LABEL_RECORD,
+    ContactScoreConfig,
+    compare_labels,
+    score_dataset,
+    write_labelled_dataset,
+)
+
+logger = logging.getLogger(__name__)
+
+# Chosen by benchmarks/choose_contact_threshold.py on the suite (docs/contact_labels.md): the middle of the
+# widest gap between out-of-contact and in-contact scores on episodes 0-99 of the collected demos (0.1256),
+# rounded: contact when more than 1/8 of the gel changed.
+DEFAULT_THRESHOLD = 0.125
+
+
+@dataclass
+class DatasetRef:
+    """A LeRobot dataset: repo id and local root."""
+
+    # Repo id (a local name together with `root`, or a Hub id).
+    repo_id: str = ""
+    # Local folder. None: $HF_LEROBOT_HOME/<repo_id>.
+    root: str | None = None
+
+    def resolved_root(self) -> Path:
+        from lerobot.utils.constants import HF_LEROBOT_HOME
+
+        if not self.repo_id:
+            raise ValueError("a `repo_id` is needed (`--dataset.repo_id=...`, `--output.repo_id=...`).")
+        return Path(self.root) if self.root else HF_LEROBOT_HOME / self.repo_id
+
+
+@dataclass
+class LabelContactConfig(ContactScoreConfig):
+    # The dataset to label (only read).
+    dataset: DatasetRef = field(default_factory=DatasetRef)
+    # The new dataset written (must differ from `dataset`).
+    output: DatasetRef = field(default_factory=DatasetRef)
+    # Tactile keys, in sensor order. None: every visual key whose name contains "tactile".
+    tactile_keys: list[str] | None = None
+    # One no-contact image per tactile key. None: each episode's first frame (wrong for tasks that start in
+    # contact: give the images then, e.g. `<root>/meta/tactile_reference/<sensor>.png`).
+    reference_images: list[str] | None = None
+    # Contact when the score exceeds this.
+    threshold: float = DEFAULT_THRESHOLD
+    # The label key written (added, or replaced if the source has it).
+    label_key: str = "observation.contact"
+    # An existing label key of the source to report agreement with (accuracy, precision, recall).
+    evaluate_against: str | None = None
+    # Replace an existing dataset at `output.root`.
+    overwrite: bool = False
+    # Frames decoded per batch.
+    batch_size: int = 64
+    # DataLoader workers decoding the frames.
+    num_workers: int = 0
+
+    def __post_init__(self) -> None:
+        self.validate()
+        if self.threshold < 0:
+            raise ValueError(f"`--threshold={self.threshold}` must be >= 0.")
+
+
+def label_contact(cfg: LabelContactConfig) -> tuple[Path, dict]:
+    """Label the dataset and write the new one; returns its root and the report."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    src, dst = cfg.dataset.resolved_root(), cfg.output.resolved_root()
+    if not (src / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"no LeRobot dataset at --dataset.root={src} (no meta/info.json).")
+    src_r, dst_r = src.resolve(), dst.resolve()
+    if dst_r == src_r or src_r in dst_r.parents or dst_r in src_r.parents:
+        raise ValueError(
+            f"--output.root={dst} must be a new folder outside the source dataset {src}: the source stays untouched."
+        )
+    if dst.exists() and not cfg.overwrite:
+        raise FileExistsError(f"{dst} already exists: choose another --output.root or pass --overwrite=true.")
+    meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=src)
+    if cfg.evaluate_against is not None and cfg.evaluate_against not in meta.features:
+        raise KeyError(
+            f"--evaluate_against={cfg.evaluate_against}: the dataset has no such key "
+            f"(features: {sorted(meta.features)})."
+        )
+    if cfg.reference_images is None and (src / "meta" / "tactile_reference").is_dir():
+        print(
+            f"Reference: each episode's first frame. {src}/meta/tactile_reference/ holds no-contact images; "
+            "pass them with --reference_images=[...] if episodes may start in contact."
+        )
+    scored = score_dataset(
+        cfg.dataset.repo_id,
+        src,
+        cfg,
+        tactile_keys=cfg.tactile_keys,
+        reference_images=cfg.reference_images,
+        label_key=cfg.evaluate_against,
+        batch_size=cfg.batch_size,
+        num_workers=cfg.num_workers,
+    )
+    labels = (scored.scores > cfg.threshold).astype(np.float32)
+    # "observation.images.tactile_left" -> "left": the names the suite's collector gives the label.
+    names = [k.rsplit(".", 1)[-1].removeprefix("tactile_") for k in scored.keys]
+    report: dict = {
+        "source": {"repo_id": cfg.dataset.repo_id, "root": str(src)},
+        "settings": asdict(cfg),
+        "contact_rate": {k: float(labels[:, i].mean()) for i, k in enumerate(scored.keys)},
+        "episodes_starting_in_contact": int(
+            sum(labels[np.nonzero(scored.episode == e)[0][0]].any() for e in np.unique(scored.episode))
+        ),
+    }
+    if scored.labels is not None:
+        report["agreement"] = {
+            "key": cfg.evaluate_against,
+            **compare_labels(labels, scored.labels, scored.keys),
+        }
+    write_labelled_dataset(src, dst, cfg.label_key, labels, names, report)
+    print(f"Wrote {dst} ({len(labels)} frames): {cfg.label_key} = score > {cfg.threshold:g}.")
+    print("contact rate: " + ", ".join(f"{k} {v:.3f}" for k, v in report["contact_rate"].items()))
+    if "agreement" in report:
+        for name, m in report["agreement"].items():
+            if name != "key":
+                print(
+                    f"agreement with {cfg.evaluate_against} [{name}]: accuracy {m['accuracy']:.4f}, "
+                    f"precision {m['precision']:.4f}, recall {m['recall']:.4f} ({m['frames']} frames)"
+                )
+    logger.info("record: %s", dst / LABEL_RECORD)
+    return dst, json.loads(json.dumps(report))
+
+
+@parser.wrap()
+def label_main(cfg: LabelContactConfig) -> Path:
+    from lerobot.utils.utils import init_logging
+
+    init_logging()
+    return label_contact(cfg)[0]
+
+
+def main() -> None:
+    label_main()
+
+
+if __name__ == "__main__":
+    main()
