@@ -372,6 +372,32 @@ def test_stock_act_checkpoint_loads_into_caat_act(tmp_path, caplog):
         assert torch.equal(v, policy.state_dict()[k]), k
 
 
+def test_stock_checkpoint_warm_start_still_loads_the_pretrained_detector(tmp_path):
+    """From a checkpoint without CAAT weights, the detector file the config names is read after loading."""
+    from lerobot_caat.core.contact_detector import ContactDetector, save_contact_detector
+
+    torch.manual_seed(0)
+    stock = ACTPolicy(
+        ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY_ACT)
+    )
+    stock.save_pretrained(tmp_path / "stock")
+    pretrained = ContactDetector(3, TINY_CAAT["contact_detector_channels"])
+    save_contact_detector(pretrained, tmp_path / "detector.safetensors")
+    cfg = CAATACTConfig(
+        input_features=features(),
+        output_features=dict(OUTPUTS),
+        **TINY_ACT,
+        **TINY_CAAT,
+        contact_detector_path=str(tmp_path / "detector.safetensors"),
+        freeze_contact_detector=True,
+    )
+    policy = CAATACTPolicy.from_pretrained(tmp_path / "stock", config=cfg)
+    for key, value in pretrained.state_dict().items():
+        assert torch.equal(policy.model.caat.contact_detector.state_dict()[key], value), key
+    assert not any(".contact_detector." in k for k in policy.newly_initialized_keys)
+    assert any(".caat.encoder." in k for k in policy.newly_initialized_keys)
+
+
 def test_checkpoint_that_does_not_fit_is_rejected(tmp_path):
     torch.manual_seed(0)
     stock_cfg = ACTConfig(input_features=features(tactile=False), output_features=dict(OUTPUTS), **TINY_ACT)

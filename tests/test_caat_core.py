@@ -265,6 +265,7 @@ def _core_config(**overrides):
         "freeze_tactile_encoder": None,
         "tactile_encoder_name": None,
         "tactile_encoder_path": None,
+        "tactile_encoder_model_args": None,
         "tactile_sensor_keys": ["observation.images.tactile_left", "observation.images.tactile_right"],
         "tactile_channels": 3,
         "contact_detector_channels": 4,

@@ -207,6 +207,21 @@ def test_lerobot_train_keeps_both_pretrained_parts_frozen(tactile_dataset, tmp_p
         assert torch.equal(weights[f"model.caat.encoder.backbone.vit.{key}"], value), key
     for key, value in load_file(str(detector)).items():
         assert torch.equal(weights[f"model.caat.contact_detector.{key}"], value), key
+    # The checkpoint is self-contained: it rebuilds on a machine without the encoder folder or detector file
+    # (a Hub download), with the architecture its config recorded and every weight from model.safetensors.
+    from lerobot_caat.policies.caat_act.modeling_caat_act import CAATACTPolicy
+
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["tactile_encoder_model_args"] and config["tactile_encoder_name"]
+    encoder.rename(encoder.with_name("moved_encoder"))
+    detector.rename(detector.with_name("moved_detector.safetensors"))
+    policy = CAATACTPolicy.from_pretrained(ckpt)
+    assert policy.newly_initialized_keys == []
+    reloaded = policy.state_dict()
+    assert all(torch.equal(reloaded[k], v) for k, v in weights.items())
+    # Building a new policy (not from a checkpoint) still reads the paths, and names the missing one.
+    with pytest.raises((FileNotFoundError, ValueError), match="moved|encoder|not found|does not exist"):
+        CAATACTPolicy(policy.config)
 
 
 def test_paper_pipeline_collect_pretrain_train_frozen_eval(tmp_path):

@@ -60,7 +60,11 @@ class CAATConfig:
     # timm model name for `tactile_encoder="timm"`, e.g. "vit_small_patch16_224".
     tactile_encoder_name: str | None = None
     # Weights for the timm encoder: a local file/folder or a Hub repo id. None: random init (tests only).
+    # Read when the policy is first built; a checkpoint holds the weights and does not read it again.
     tactile_encoder_path: str | None = None
+    # timm `create_model` arguments of the encoder (e.g. embed_dim, depth), recorded from the weights'
+    # config.json when the policy is built, so that its checkpoints rebuild the ViT without that folder.
+    tactile_encoder_model_args: dict | None = None
     # Freeze the tactile encoder. None: frozen for "timm" (as in the paper), trainable for "patch".
     freeze_tactile_encoder: bool | None = None
     # Patch size of the patch encoder (token grid = image size / patch size).
@@ -99,6 +103,7 @@ class CAATConfig:
     # Width of the detector's first conv layer.
     contact_detector_channels: int = 16
     # Load detector weights from this file (safetensors from `save_contact_detector`). None: train jointly.
+    # Read when the policy is first built; a checkpoint holds the weights and does not read it again.
     contact_detector_path: str | None = None
     # Freeze the detector (the paper uses a frozen, pretrained one).
     freeze_contact_detector: bool = False

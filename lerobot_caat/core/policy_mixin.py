@@ -16,13 +16,14 @@ import torch
 from safetensors.torch import load_model as load_model_as_safetensor
 from torch import Tensor
 
+from lerobot_caat.core.checkpoint_loading import building_from_checkpoint
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.contact_detector import contact_loss_and_accuracy
 from lerobot_caat.core.input_checks import check_inputs, policy_input_specs
 from lerobot_caat.core.model_card import CARD_TAGS, caat_card_sections, find_eval_results, with_caat_sections
 from lerobot_caat.core.reference import EpisodeReference, EpisodeReferenceCache
 from lerobot_caat.core.tactile_images import check_tactile_frame, tactile_transform
-from lerobot_caat.core.tactile_tokenizer import TactileTokens
+from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens
 
 logger = logging.getLogger(__name__)
 
@@ -352,6 +353,14 @@ class CAATPolicyMixin:
     # Loading
     # ------------------------------------------------------------------------------------------
     @classmethod
+    def from_pretrained(cls, *args, **kwargs):
+        """LeRobot's ``from_pretrained``; the CAAT modules take the pretrained encoder and detector from the
+        checkpoint, so ``tactile_encoder_path`` / ``contact_detector_path`` need not exist where it is loaded
+        (:mod:`lerobot_caat.core.checkpoint_loading`)."""
+        with building_from_checkpoint():
+            return super().from_pretrained(*args, **kwargs)
+
+    @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         from lerobot.utils.device_utils import resolve_safetensors_device
 
@@ -365,6 +374,11 @@ class CAATPolicyMixin:
                 f"checkpoint {model_file} does not fit this {cls.name} policy: missing {other[:10]} "
                 f"({len(other)} total), unexpected {unexpected[:10]} ({len(unexpected)} total)."
             )
+        # A checkpoint without CAAT weights (a stock backbone): the pretrained encoder / detector the config
+        # names are read now (they were not while the policy was rebuilt, see `from_pretrained`).
+        for module in model.modules():
+            if isinstance(module, CAATModule):
+                is_caat = module.load_deferred_parts(is_caat)
         model.newly_initialized_keys = sorted(is_caat)
         if is_caat:
             modules = sorted({k.split(".")[k.split(".").index(CAAT_MODULE_NAME) + 1] for k in is_caat})

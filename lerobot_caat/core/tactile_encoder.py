@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
+from lerobot_caat.core.checkpoint_loading import weights_come_from_checkpoint
 from lerobot_caat.core.config import tactile_encoder_frozen
 
 logger = logging.getLogger(__name__)
@@ -69,39 +70,63 @@ class TimmViTTactileEncoder(nn.Module):
         model_name: str | None = None,
         weights: str | None = None,
         normalization: str | None = None,
+        model_args: dict | None = None,
     ):
         super().__init__()
-        folder = _folder_config(weights)
-        model_name = model_name or folder.get("architecture")
-        if model_name is None:
-            raise ValueError(
-                "`tactile_encoder_name` is needed: the weights at "
-                f"{weights!r} carry no timm config.json with an 'architecture'."
+        # Rebuilding one of our checkpoints with the architecture it recorded: its state dict holds the
+        # weights, and the weights' folder need not exist here.
+        from_checkpoint = weights_come_from_checkpoint() and model_name is not None and model_args is not None
+        # Read after loading the checkpoint only if it lacks the encoder (:meth:`load_deferred_weights`).
+        self.deferred_weights = weights if from_checkpoint else None
+        if from_checkpoint:
+            weights = None
+        else:
+            folder = _folder_config(weights)
+            model_name = model_name or folder.get("architecture")
+            if model_name is None:
+                raise ValueError(
+                    "`tactile_encoder_name` is needed: the weights at "
+                    f"{weights!r} carry no timm config.json with an 'architecture'."
+                )
+            _check_pretraining_settings(
+                folder.get("caat", {}), weights, in_channels, image_size, normalization
             )
-        _check_pretraining_settings(folder.get("caat", {}), weights, in_channels, image_size, normalization)
-        # timm's Hub folder convention: config.json's "model_args" are create_model keyword arguments.
-        model_args = {
-            k: v
-            for k, v in folder.get("model_args", {}).items()
-            if k not in ("img_size", "in_chans", "num_classes", "pretrained")
-        }
+            # timm's Hub folder convention: config.json's "model_args" are create_model keyword arguments.
+            model_args = {
+                k: v
+                for k, v in folder.get("model_args", {}).items()
+                if k not in ("img_size", "in_chans", "num_classes", "pretrained")
+            }
+        self.model_name, self.model_args = model_name, dict(model_args)
         self.vit = create_timm_vit(
-            model_name, model_args, image_size, in_channels, key="tactile_encoder_name"
+            model_name, self.model_args, image_size, in_channels, key="tactile_encoder_name"
         )
         if weights is not None:
-            state = _load_weights(weights)
-            missing, unexpected = self.vit.load_state_dict(_strip_prefixes(state), strict=False)
-            missing = [k for k in missing if not k.startswith("head")]
-            if missing:
-                raise ValueError(
-                    f"tactile encoder weights {weights!r} lack {len(missing)} keys, e.g. {missing[:5]}."
-                )
-            if unexpected:
-                logger.info(
-                    "tactile encoder: ignored %d unexpected keys (e.g. %s)", len(unexpected), unexpected[:3]
-                )
+            self.load_weights(weights)
         self.out_dim = self.vit.num_features
         self.grid = self.vit.patch_embed.grid_size
+
+    def load_weights(self, weights: str) -> None:
+        """The ViT's weights from a timm folder / file / Hub repo id (a classifier head is ignored)."""
+        state = _load_weights(weights)
+        missing, unexpected = self.vit.load_state_dict(_strip_prefixes(state), strict=False)
+        missing = [k for k in missing if not k.startswith("head")]
+        if missing:
+            raise ValueError(
+                f"tactile encoder weights {weights!r} lack {len(missing)} keys, e.g. {missing[:5]}."
+            )
+        if unexpected:
+            logger.info(
+                "tactile encoder: ignored %d unexpected keys (e.g. %s)", len(unexpected), unexpected[:3]
+            )
+
+    def load_deferred_weights(self) -> bool:
+        """Load the weights skipped while rebuilding from a checkpoint (one without them); True if loaded."""
+        if self.deferred_weights is None:
+            return False
+        self.load_weights(self.deferred_weights)
+        self.deferred_weights = None
+        return True
 
     def forward(self, x: Tensor) -> Tensor:
         tokens = self.vit.forward_features(x)[:, self.vit.num_prefix_tokens :]
@@ -210,7 +235,11 @@ class TactileEncoder(nn.Module):
                 model_name=config.tactile_encoder_name,
                 weights=config.tactile_encoder_path,
                 normalization=config.tactile_normalization,
+                model_args=config.tactile_encoder_model_args,
             )
+            # Saved with the policy's config: its checkpoints rebuild this ViT without the weights' folder.
+            config.tactile_encoder_name = self.backbone.model_name
+            config.tactile_encoder_model_args = self.backbone.model_args
             native = tuple(self.backbone.grid)
         self.out_dim = self.backbone.out_dim
         self.token_grid = tuple(config.tactile_token_grid) if config.tactile_token_grid else native

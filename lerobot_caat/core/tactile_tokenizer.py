@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from lerobot_caat.core.checkpoint_loading import weights_come_from_checkpoint
 from lerobot_caat.core.contact_detector import ContactDetector, load_contact_detector
 from lerobot_caat.core.fusion import ContactScaling, ModalityGate
 from lerobot_caat.core.masking import dynamic_tactile_mask
@@ -71,19 +72,42 @@ class CAATModule(nn.Module):
         rows, cols = self.encoder.token_grid
         self.register_buffer("grid_pos", sincos_2d(rows, cols, dim_model), persistent=False)
         self.contact_detector = ContactDetector(channels, config.contact_detector_channels)
-        if config.contact_detector_path:
-            expected = {
-                "tactile_image_size": list(config.tactile_image_size),
-                "tactile_normalization": config.tactile_normalization,
-                "tactile_channels": channels,
-            }
-            load_contact_detector(self.contact_detector, config.contact_detector_path, expected)
-            logger.info("Loaded contact detector from %s", config.contact_detector_path)
+        # A checkpoint of this policy holds the detector's weights: while one is loaded the file is read only
+        # if the checkpoint lacks them (a stock backbone's checkpoint; `load_deferred_parts`).
+        self._detector_deferred = bool(config.contact_detector_path) and weights_come_from_checkpoint()
+        if config.contact_detector_path and not self._detector_deferred:
+            self._load_contact_detector()
         if config.freeze_contact_detector:
             self.contact_detector.requires_grad_(False)
         self.scaling = ContactScaling(config.scaling, config.gamma_no_contact, config.gamma_contact)
         self.gate = ModalityGate() if config.fusion == "gate" else None
         self.reference_cache = ReferenceFeatureCache()
+
+    def _load_contact_detector(self) -> None:
+        config = self.config
+        expected = {
+            "tactile_image_size": list(config.tactile_image_size),
+            "tactile_normalization": config.tactile_normalization,
+            "tactile_channels": config.tactile_channels,
+        }
+        load_contact_detector(self.contact_detector, config.contact_detector_path, expected)
+        logger.info("Loaded contact detector from %s", config.contact_detector_path)
+
+    def load_deferred_parts(self, missing_keys: list[str]) -> list[str]:
+        """After loading a checkpoint: the pretrained encoder / detector it lacked (``missing_keys``), from
+        their configured paths. Returns the missing keys that remain missing."""
+        loaded = []
+        backbone = self.encoder.backbone
+        if any(".caat.encoder." in f".{k}" for k in missing_keys) and getattr(
+            backbone, "deferred_weights", None
+        ):
+            backbone.load_deferred_weights()
+            loaded.append(".caat.encoder.")
+        if self._detector_deferred and any(".caat.contact_detector." in f".{k}" for k in missing_keys):
+            self._load_contact_detector()
+            loaded.append(".caat.contact_detector.")
+        self._detector_deferred = False
+        return [k for k in missing_keys if not any(part in f".{k}" for part in loaded)]
 
     @property
     def num_sensors(self) -> int:

@@ -49,6 +49,7 @@ from transformers import AttentionInterface
 from transformers.models.gemma import modeling_gemma
 from transformers.models.gemma.modeling_gemma import repeat_kv
 
+from lerobot_caat.core.checkpoint_loading import building_from_checkpoint
 from lerobot_caat.core.constants import ModalityGroup
 from lerobot_caat.core.fusion import scales_for
 from lerobot_caat.core.grouped_softmax import group_indices, grouped_softmax
@@ -640,10 +641,13 @@ class CAATPI0Policy(CAATPolicyMixin, PI0Policy):
 
         Weights go through :meth:`CAATPolicyMixin._load_as_safetensor`: non-strict with an exact check
         that the only missing keys are the new CAAT modules (reported in ``model.newly_initialized_keys``).
+        The pretrained tactile encoder / detector come from the checkpoint when it has them
+        (:meth:`CAATPolicyMixin.from_pretrained`).
         """
-        return PreTrainedPolicy.from_pretrained.__func__(
-            cls, pretrained_name_or_path, config=config, strict=strict, **kwargs
-        )
+        with building_from_checkpoint():
+            return PreTrainedPolicy.from_pretrained.__func__(
+                cls, pretrained_name_or_path, config=config, strict=strict, **kwargs
+            )
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
