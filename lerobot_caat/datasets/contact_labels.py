@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from lerobot_caat.core.tactile_images import prepare_tactile
+from lerobot_caat.pretrain.data import dataset_tactile_keys
 
 SCORES = ("changed_fraction", "mean_abs")
 # Written into the new dataset: how its labels were made.
@@ -80,23 +81,6 @@ def load_reference_images(paths: list[str], keys: list[str]) -> Tensor:
     return torch.stack(images)
 
 
-def tactile_keys_of(meta, wanted: list[str] | None) -> list[str]:
-    """The dataset's tactile keys: ``wanted``, or every visual key whose name contains "tactile"."""
-    visual = [k for k, ft in meta.features.items() if ft["dtype"] in ("image", "video")]
-    keys = [k for k in visual if "tactile" in k] if wanted is None else list(wanted)
-    missing = [k for k in keys if k not in visual]
-    if missing:
-        raise KeyError(
-            f"tactile keys {missing} are not image/video features of the dataset (it has {visual})."
-        )
-    if not keys:
-        raise ValueError(
-            f"no visual key contains 'tactile' (images: {visual}); name the sensors with "
-            "`--tactile_keys='[observation.images.<name>, ...]'`."
-        )
-    return keys
-
-
 @dataclass
 class ScoredFrames:
     """Per-frame scores of a dataset, in dataset index order."""
@@ -128,7 +112,7 @@ def score_dataset(
 
     cfg.validate()
     ds = LeRobotDataset(repo_id, root=root)
-    keys = tactile_keys_of(ds.meta, tactile_keys)
+    keys = dataset_tactile_keys(ds.meta, tactile_keys, "the dataset", "tactile_keys")
     fixed = load_reference_images(reference_images, keys) if reference_images else None
     has_labels = label_key is not None and label_key in ds.meta.features
     loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=num_workers)

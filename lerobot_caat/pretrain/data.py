@@ -84,18 +84,21 @@ class TactileFrames:
         return self.references[self.episode[index]]
 
 
-def _tactile_keys(meta, wanted: list[str] | None, repo_id: str) -> list[str]:
+def dataset_tactile_keys(meta, wanted: list[str] | None, where: str, flag: str) -> list[str]:
+    """A dataset's tactile keys: ``wanted``, or every visual key whose name contains "tactile".
+
+    ``where`` names the dataset and ``flag`` the CLI option in the errors (the pretraining commands and
+    ``lerobot-caat-label-contact`` share this rule).
+    """
     visual = [k for k, ft in meta.features.items() if ft["dtype"] in ("image", "video")]
     keys = [k for k in visual if "tactile" in k] if wanted is None else list(wanted)
     missing = [k for k in keys if k not in visual]
     if missing:
-        raise KeyError(
-            f"dataset {repo_id!r}: `dataset.tactile_keys` {missing} are not among its images {visual}."
-        )
+        raise KeyError(f"{where}: `{flag}` {missing} are not among its images {visual}.")
     if not keys:
         raise ValueError(
-            f"dataset {repo_id!r} has no visual key containing 'tactile' (images: {visual}); name the sensors "
-            "with `--dataset.tactile_keys='[observation.images.<name>, ...]'`."
+            f"{where} has no visual key containing 'tactile' (images: {visual}); name the sensors "
+            f"with `--{flag}='[observation.images.<name>, ...]'`."
         )
     return keys
 
@@ -114,7 +117,7 @@ def load_tactile_frames(cfg: TactileDatasetsConfig) -> TactileFrames:
     keys: list[str] | None = None
     for repo_id, root in zip(cfg.repo_ids, roots, strict=True):
         meta = LeRobotDatasetMetadata(repo_id, root=root)
-        ds_keys = _tactile_keys(meta, cfg.tactile_keys, repo_id)
+        ds_keys = dataset_tactile_keys(meta, cfg.tactile_keys, f"dataset {repo_id!r}", "dataset.tactile_keys")
         if keys is not None and ds_keys != keys:
             raise ValueError(f"dataset {repo_id!r} has tactile keys {ds_keys}, the first dataset has {keys}.")
         keys = ds_keys
