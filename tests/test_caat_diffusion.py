@@ -181,7 +181,7 @@ def test_dropping_masked_tactile_tokens_is_exact(fusion, contact):
     noise = torch.randn(3, 10, ACTION_DIM)
     outputs, widths = [], []
     for drop in (True, False):
-        policy.config.drop_masked_tactile_tokens = drop
+        policy.config.pack_kept_tactile_tokens = drop
         torch.manual_seed(1)
         outputs.append(policy.predict_action_chunk(batch, noise=noise))  # fused attention path
         with policy.capture_attention() as record:

@@ -87,9 +87,17 @@ def test_stock_pi0_checkpoint_warm_starts_identically(tokenizer, tmp_path, caplo
     tokens = policy.model.caat_handoff.tokens
     assert 0 < tokens.keep.float().mean() < 1 and tokens.contact.any()  # tactile present, partly masked
     stock_actions = stock.model.sample_actions(images, img_masks, lang, lang_mask, state, noise=noise)
-    assert torch.equal(caat_actions, stock_actions)
     caat_loss = policy.model.forward(images, img_masks, lang, lang_mask, state, actions, noise, time)
     stock_loss = stock.model.forward(images, img_masks, lang, lang_mask, state, actions, noise, time)
+    # Packed kept tactile tokens (the default) change the prefix length, so the VLM's matmuls over the
+    # (masked) tactile keys are blocked differently: equal to float rounding. With the tokens in place
+    # (same length as ever) the actions and the loss are stock pi0's bit for bit.
+    torch.testing.assert_close(caat_actions, stock_actions, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(caat_loss, stock_loss, rtol=1e-6, atol=1e-6)
+    policy.config.pack_kept_tactile_tokens = False
+    caat_actions = policy.model.sample_actions(images, img_masks, lang, lang_mask, state, noise=noise)
+    assert torch.equal(caat_actions, stock_actions)
+    caat_loss = policy.model.forward(images, img_masks, lang, lang_mask, state, actions, noise, time)
     assert torch.equal(caat_loss, stock_loss)
 
 
@@ -137,7 +145,9 @@ def test_joint_training_path_equals_kv_cached_path(tokenizer, fusion, scaling):
 
 @pytest.mark.parametrize("form", ["zero", "drop"])
 def test_masked_tactile_tokens_are_keys_only_in_the_zero_form(tokenizer, form):
-    policy = CAATPI0Policy(tiny_caat_config(tokenizer, masked_tactile_tokens=form)).eval()
+    # Keys in place (not packed), so that the masked ones can be looked at; packing: test_token_packing.py.
+    config = tiny_caat_config(tokenizer, masked_tactile_tokens=form, pack_kept_tactile_tokens=False)
+    policy = CAATPI0Policy(config).eval()
     with torch.no_grad():
         policy.model.caat.readout_blend.weight.fill_(1.0)
     batch = prepared(policy.config)

@@ -92,6 +92,10 @@ class CAATConfig:
     # sequence with its position, as a key of self-attention and of the tactile readout. Default "drop":
     # measured 4-5 points better over 2 seeds (docs/results.md, pilot_masking).
     masked_tactile_tokens: str = "drop"
+    # With "drop": carry only the kept tactile tokens (each batch padded to its largest kept count), so encoder
+    # and readout cost scale with the keep ratio. Exact: dropped tokens are no attention keys, nothing depends
+    # on them. False keeps them in place as ignored keys (same outputs; for comparison and benchmarks).
+    pack_kept_tactile_tokens: bool = True
 
     # --- Contact detector ---
     # Per-frame contact label key (per sensor or per frame); never a model input, never normalised.

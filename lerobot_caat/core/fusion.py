@@ -187,6 +187,9 @@ def projected_attention(
     out = 0.0
     blocks = []
     for (group, start, stop), scale in zip(layout.groups, scales, strict=True):
+        if stop == start:  # an empty group (e.g. no tactile token kept after packing) contributes 0
+            blocks.append(q.new_zeros(bsz, heads, lq, 0))
+            continue
         scale = scale.to(q.dtype)
         allowed = None
         if key_padding_mask is not None and (masked_groups is None or group in masked_groups):

@@ -19,6 +19,7 @@ from lerobot_caat.core.fusion import ContactScaling, ModalityGate
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.core.reference import ReferenceFeatureCache
 from lerobot_caat.core.tactile_encoder import TactileEncoder
+from lerobot_caat.core.token_packing import tactile_sequence
 
 logger = logging.getLogger(__name__)
 
@@ -128,22 +129,37 @@ class CAATModule(nn.Module):
         return feats.reshape(b, s, *feats.shape[1:])
 
     def encode_reference(self, reference: Tensor) -> Tensor:
-        """``encode(reference)``; at inference (eval mode, no grad) reused while the frames and the encoder
-        weights are unchanged (:class:`ReferenceFeatureCache`)."""
-        if self.training or torch.is_grad_enabled():
-            return self.encode(reference)
-        version = self.encoder.weights_version()
-        features = self.reference_cache.lookup(reference, version)
-        if features is None:
-            features = self.encode(reference)
-            self.reference_cache.store(reference, features, version)
-        return features
+        """``encode(reference)`` without autograd: the reference only decides the boolean mask, so no
+        gradient ever flows through it (exact, and training skips its backward and activations). At
+        inference (eval mode, no grad) reused while the frames and the encoder weights are unchanged
+        (:class:`ReferenceFeatureCache`)."""
+        reuse = not (self.training or torch.is_grad_enabled())
+        with torch.no_grad():
+            if not reuse:
+                return self.encode(reference)
+            version = self.encoder.weights_version()
+            features = self.reference_cache.lookup(reference, version)
+            if features is None:
+                features = self.encode(reference)
+                self.reference_cache.store(reference, features, version)
+            return features
 
     def positions(self) -> Tensor:
         """(S*N, D): 2-D grid positions plus the learned sensor embedding."""
         n = self.tokens_per_sensor
         sensor = self.sensor_embed.weight.repeat_interleave(n, dim=0)
         return self.grid_pos.repeat(self.num_sensors, 1) + sensor
+
+    def sequence_tokens(
+        self, tokens: TactileTokens, positions_added: bool = False
+    ) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """``tokens`` as the tactile group of a sequence (:func:`tactile_sequence`): (B, K, D) tokens,
+        (B, K, D) positions ((1, L, D) when not packed; None with ``positions_added``: they are added to
+        the tokens) and the (B, K) keys to ignore (None: every token is a key)."""
+        pack = self.config.pack_kept_tactile_tokens
+        if positions_added:
+            return tactile_sequence(tokens.tokens + tokens.pos, None, tokens.ignored_keys, pack)
+        return tactile_sequence(tokens.tokens, tokens.pos.unsqueeze(0), tokens.ignored_keys, pack)
 
     def tokenize(
         self,
@@ -164,13 +180,14 @@ class CAATModule(nn.Module):
         feats = self.encode(tactile)
         if reference_features is None:
             reference_features = self.encode_reference(reference)
-        if self.config.tactile_masking:
-            keep, similarity = dynamic_tactile_mask(feats, reference_features, self.config.mask_threshold)
-        else:
-            similarity = torch.nn.functional.cosine_similarity(
-                feats, reference_features.expand_as(feats), dim=-1
-            )
-            keep = torch.ones_like(similarity, dtype=torch.bool)
+        with torch.no_grad():  # the mask is boolean: no gradient flows through the similarities
+            if self.config.tactile_masking:
+                keep, similarity = dynamic_tactile_mask(feats, reference_features, self.config.mask_threshold)
+            else:
+                similarity = torch.nn.functional.cosine_similarity(
+                    feats, reference_features.expand_as(feats), dim=-1
+                )
+                keep = torch.ones_like(similarity, dtype=torch.bool)
         keep = keep.flatten(1)
         drop_masked = self.config.tactile_masking and self.config.masked_tactile_tokens == "drop"
         tokens = self.proj(feats.flatten(1, 2)) * keep.unsqueeze(-1).to(feats.dtype)

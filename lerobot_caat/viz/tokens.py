@@ -7,10 +7,12 @@ sequences differ per backbone:
   queries = the ``chunk_size`` action queries of every decoder layer;
 - ``caat_diffusion``: ``[proprio (state per observation step) + time token | camera cells | tactile tokens]``
   for every observation step (``n_obs_steps``; the maps show the current, last one), queries = the
-  ``horizon`` action tokens of the readout block; with ``masked_tactile_tokens="drop"`` the masked tactile
-  tokens are removed from the sequence (kept ones keep their order, so they are mapped back here);
+  ``horizon`` action tokens of the readout block;
 - ``caat_pi0``: ``[camera patches | language | tactile | state | actions]`` (``record["key_groups"]``),
   queries = the expert's action tokens (its state-token query is left out) of every expert layer.
+
+With ``masked_tactile_tokens="drop"`` every backbone packs the kept tactile tokens (``pack_kept_tactile_tokens``):
+masked ones are not in the sequence, kept ones keep their order, so they are mapped back here.
 
 Camera grids are measured by running the backbone's own camera encoder on a blank image of the observed
 size (exact for any ResNet / crop / resize setting); the region of the image they cover follows the
@@ -197,8 +199,8 @@ def _tactile_tokens(policy, record: dict, key_range: tuple[int, int] | None, n_o
         start, stop = key_range
         if stop - start == keep.size:
             keys = np.arange(start, stop)
-        elif stop - start == int(keep.sum()):  # masked tokens removed, kept ones in order
-            keys[keep] = np.arange(start, stop)
+        elif stop - start >= int(keep.sum()):  # packed: kept tokens first, in order (then batch padding)
+            keys[keep] = np.arange(start, start + int(keep.sum()))
         else:
             raise ValueError(
                 f"{policy.name} recorded {stop - start} tactile keys, but there are {keep.size} tactile tokens "
@@ -235,9 +237,13 @@ def _pi0_key_map(policy, record: dict, cameras: dict[str, CameraGeometry]) -> Ke
     caat = policy.model.caat
     n, grid = caat.tokens_per_sensor, tuple(caat.encoder.token_grid)
     tac_idx = np.flatnonzero(key_groups == int(ModalityGroup.TACTILE))
-    keep = as_numpy(record["keep"]).astype(bool).reshape(-1, len(tac_idx))[0]
+    keep = as_numpy(record["keep"]).astype(bool).reshape(-1, len(caat.sensor_keys) * n)[0]
+    keys = tac_idx
+    if len(tac_idx) != keep.size:  # packed: kept tokens first, in order (then batch padding)
+        keys = np.full(keep.shape, -1, dtype=np.int64)
+        keys[keep] = tac_idx[: int(keep.sum())]
     for s, key in enumerate(caat.sensor_keys):
         images.append(
-            ImageTokens(key, "tactile", grid, tac_idx[s * n : (s + 1) * n], keep=keep[s * n : (s + 1) * n])
+            ImageTokens(key, "tactile", grid, keys[s * n : (s + 1) * n], keep=keep[s * n : (s + 1) * n])
         )
     return KeyMap(key_groups, images, slice(-config.chunk_size, None))

@@ -155,13 +155,19 @@ class CAATACT(ACT):
         cams, cam_pos = self._camera_group(batch, proprio)
         tokens = self.caat.tokenize(inputs.tactile, inputs.reference, contact_labels=inputs.labels)
         self.caat_handoff.tokens = tokens
-        tactile = tokens.tokens.transpose(0, 1)  # (S*N, B, D), exactly zero where masked
+        tactile, tactile_pos, ignored = self.caat.sequence_tokens(tokens)  # (B, K, D), (B|1, K, D), (B, K)
+        tactile, tactile_pos = tactile.transpose(0, 1), tactile_pos.transpose(0, 1)
         if self.config.fusion == "gate":
             alpha, one_minus_alpha = self.caat.gate()
             cams, tactile = cams * alpha, tactile * one_minus_alpha
 
         encoder_in = torch.cat([proprio, cams, tactile], dim=0)
-        pos_embed = torch.cat([proprio_pos, cam_pos, tokens.pos.unsqueeze(1).to(encoder_in.dtype)], dim=0)
+        # Packed tactile positions differ per sample: the shared positions are broadcast to the batch then.
+        batch_pos = (-1, tactile_pos.shape[1], -1)
+        pos_embed = torch.cat(
+            [proprio_pos.expand(batch_pos), cam_pos.expand(batch_pos), tactile_pos.to(encoder_in.dtype)],
+            dim=0,
+        )
         n_proprio, n_cam = proprio.shape[0], cams.shape[0]
         layout = ModalityLayout(
             [
@@ -171,9 +177,9 @@ class CAATACT(ACT):
             ]
         )
         key_padding_mask = None
-        if tokens.ignored_keys is not None:
-            visible = tokens.ignored_keys.new_zeros(tokens.ignored_keys.shape[0], n_proprio + n_cam)
-            key_padding_mask = torch.cat([visible, tokens.ignored_keys], dim=1)
+        if ignored is not None:
+            visible = ignored.new_zeros(ignored.shape[0], n_proprio + n_cam)
+            key_padding_mask = torch.cat([visible, ignored], dim=1)
         encoder_out = self.encoder(encoder_in, pos_embed=pos_embed, key_padding_mask=key_padding_mask)
         decoder_out = self._decode(encoder_out, pos_embed, layout, key_padding_mask, tokens)
         actions = self.action_head(decoder_out.transpose(0, 1))

@@ -68,10 +68,6 @@ class CAATDiffusionConfig(CAATConfig, DiffusionConfig):
     # Reuse the observation-token states across the denoising steps of a chunk (exact; only with
     # `obs_attends_to_actions=False`). False recomputes them every step (same output, for benchmarking).
     cache_observation_tokens: bool = True
-    # With `masked_tactile_tokens="drop"`: remove masked tactile tokens from the sequence (per batch, padded
-    # to the largest kept count). Exact: they are never attention keys, so no other token depends on them.
-    # False keeps them in place (padding-masked). No effect with "zero" (masked tokens are keys).
-    drop_masked_tactile_tokens: bool = True
 
     # --- Inference ---
     # Scheduler used for sampling: "DDPM", "DDIM", or None (= `noise_scheduler_type`). Same betas as training.

@@ -62,6 +62,7 @@ from lerobot_caat.core.fusion import (
 )
 from lerobot_caat.core.policy_mixin import CAATHandoff, CAATPolicyMixin, TactileInputs, record_tactile_state
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens, sincos_2d
+from lerobot_caat.core.token_packing import tactile_sequence
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig
 
 
@@ -93,24 +94,6 @@ class ObservationContext:
     prefix_cache: PrefixCache | None = None
     # When set, the readout writes its weights (last denoising step) and layout here.
     record: dict | None = field(default=None)
-
-
-def compact_kept_tokens(tokens: Tensor, keep: Tensor) -> tuple[Tensor, Tensor]:
-    """Move each sample's kept tokens to the front and cut the batch to its largest kept count.
-
-    Args:
-        tokens: (B, L, D); keep: (B, L) bool.
-    Returns:
-        (B, K, D) tokens and (B, K) keep, K = the largest kept count (0 when nothing is kept: the tactile
-        group is then empty and contributes nothing); order among kept tokens is preserved (positions were
-        added before, so nothing is lost).
-    """
-    counts = keep.sum(dim=1)
-    width = int(counts.max())
-    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :width]
-    tokens = tokens.gather(1, order.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
-    keep = torch.arange(width, device=keep.device).unsqueeze(0) < counts.unsqueeze(1)
-    return tokens, keep
 
 
 class CameraTokenEncoder(DiffusionRgbEncoder):
@@ -464,16 +447,12 @@ class CAATDiffusionModel(DiffusionModel):
         if config.fusion == "gate":
             alpha, one_minus_alpha = self.caat.gate()
             cameras, tactile = cameras * alpha, tactile * one_minus_alpha
+        ignored = None if tokens.ignored_keys is None else tokens.ignored_keys.reshape(batch_size, -1)
+        tactile, _, ignored = tactile_sequence(tactile, None, ignored, config.pack_kept_tactile_tokens)
         key_padding_mask = None
-        if tokens.ignored_keys is not None:
-            keep = ~tokens.ignored_keys.reshape(batch_size, -1)
-            if config.drop_masked_tactile_tokens:
-                tactile, keep = compact_kept_tokens(tactile, keep)
-            visible = keep.new_zeros(batch_size, n_proprio + cameras.shape[1])
-            key_padding_mask = torch.cat([visible, ~keep], dim=1)
-            if not bool(key_padding_mask.any()):
-                # E.g. batch 1 after dropping masked tokens: no mask keeps the attention fast paths.
-                key_padding_mask = None
+        if ignored is not None:
+            visible = ignored.new_zeros(batch_size, n_proprio + cameras.shape[1])
+            key_padding_mask = torch.cat([visible, ignored], dim=1)
         scales = None
         if config.fusion == "caat":
             # z of the current (last) observation step switches the gammas.

@@ -335,14 +335,14 @@ class CAATPI0Pytorch(PI0Pytorch):
             )
         tokens = self.caat.tokenize(inputs.tactile, inputs.reference, contact_labels=inputs.labels)
         self.caat_handoff.tokens = tokens
-        bsize, n_tactile = tokens.keep.shape
         positions = torch.cumsum(pad_masks, dim=1) - 1
         offsets = pad_masks.sum(dim=1)
-        tactile = (tokens.tokens + tokens.pos).to(embs.dtype)
+        tactile, _, ignored = self.caat.sequence_tokens(tokens, positions_added=True)
+        tactile = tactile.to(embs.dtype)
+        bsize, n_tactile = tactile.shape[:2]
         block = torch.zeros(bsize, n_tactile, dtype=att_masks.dtype, device=att_masks.device)
-        block[:, 0] = True
-        ignored = tokens.ignored_keys
-        key_is_valid = tokens.keep.new_ones(tokens.keep.shape) if ignored is None else ~ignored
+        block[:, :1] = True  # a new attention block (none when packing left no tactile token)
+        key_is_valid = torch.ones_like(block) if ignored is None else ~ignored
         return CAATPrefix(
             embs=torch.cat([embs, tactile], dim=1),
             pad_masks=torch.cat([pad_masks, key_is_valid], dim=1),

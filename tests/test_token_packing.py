@@ -1,0 +1,180 @@
+"""Packed kept tactile tokens (``pack_kept_tactile_tokens``) compute exactly what the unpacked sequence does.
+
+With ``masked_tactile_tokens="drop"`` a masked token is never an attention key, so removing it from the
+sequence may change only the cost. Checked on every backbone for losses, every gradient and predicted
+actions, on batches whose samples keep none, some and all of their tactile tokens, and on a batch where no
+sample keeps any (the tactile group is then empty).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from caat_test_utils import TACTILE_KEYS, TACTILE_SIZE
+from test_caat_act import make_batch as act_batch
+from test_caat_act import make_policy as act_policy
+
+from lerobot_caat.core.constants import reference_key
+from lerobot_caat.core.token_packing import pack_kept_tokens, tactile_sequence
+
+# float32 comparisons (predicted actions; diffusion and pi0 training).
+TOLERANCE = {"rtol": 1e-5, "atol": 1e-6}
+
+
+def test_pack_moves_kept_tokens_first_in_order_and_pads_the_rest():
+    keep = torch.tensor([[False, True, False, True, False], [True, False, False, False, False], [False] * 5])
+    tokens = torch.arange(15.0).reshape(3, 5, 1).expand(3, 5, 2)
+    positions = torch.arange(5.0).reshape(1, 5, 1).expand(3, 5, 2)
+    packed = pack_kept_tokens(keep, tokens, positions)
+    assert packed.width == 2
+    out_tokens, out_pos = packed.values
+    assert out_tokens[:, :, 0].tolist()[:2] == [
+        [1.0, 3.0],
+        [5.0, 6.0],
+    ]  # sample 1: its kept token, then padding
+    assert out_pos[0, :, 0].tolist() == [1.0, 3.0] and out_pos[1, 0, 0] == 0.0
+    assert packed.ignored_keys.tolist() == [[False, False], [False, True], [True, True]]
+
+
+def test_pack_without_padding_needs_no_mask_and_keeps_the_layout_when_one_sample_keeps_all():
+    keep = torch.tensor([[True, False, True], [False, True, True]])
+    packed = pack_kept_tokens(keep, torch.randn(2, 3, 4))
+    assert packed.width == 2 and packed.ignored_keys is None  # e.g. batch 1: no key padding mask at all
+    full = torch.tensor([[True, True, True], [False, True, False]])
+    values = torch.randn(2, 3, 4)
+    packed = pack_kept_tokens(full, values)
+    assert packed.values[0] is values and torch.equal(packed.ignored_keys, ~full)
+    empty = pack_kept_tokens(torch.zeros(2, 3, dtype=torch.bool), values)
+    assert empty.width == 0 and empty.values[0].shape == (2, 0, 4) and empty.ignored_keys is None
+
+
+def test_unpacked_and_zero_form_pass_through():
+    tokens, pos = torch.randn(2, 3, 4), torch.randn(1, 3, 4)
+    ignored = torch.tensor([[True, False, True], [False, False, True]])
+    assert tactile_sequence(tokens, pos, ignored, pack=False) == (tokens, pos, ignored)
+    assert tactile_sequence(tokens, pos, None, pack=True) == (tokens, pos, None)
+    with pytest.raises(ValueError, match=r"\(B, L, \.\.\.\)"):
+        pack_kept_tokens(ignored, torch.randn(3, 4))
+
+
+def _touch(batch: dict, pattern: str, history: bool = False) -> dict:
+    """Current tactile frames equal to their references except where ``pattern`` says, per sample:
+    "-" no change (no token kept), "q" a quarter of the pad changed, "a" all of it changed."""
+    for key in TACTILE_KEYS:
+        ref = batch[reference_key(key)]
+        cur = ref.clone()
+        for i, kind in enumerate(pattern):
+            sample = cur[i, -1] if history else cur[i]  # diffusion: the current observation step
+            if kind == "q":
+                sample[:, : TACTILE_SIZE // 2, : TACTILE_SIZE // 2] = -sample[
+                    :, : TACTILE_SIZE // 2, : TACTILE_SIZE // 2
+                ]
+            elif kind == "a":
+                sample.copy_(-sample)
+        batch[key] = cur
+    return batch
+
+
+def _loss_and_grads(policy, batch: dict, pack: bool, seed: int = 3) -> tuple[torch.Tensor, dict]:
+    policy.config.pack_kept_tactile_tokens = pack
+    policy.train()
+    policy.zero_grad()
+    torch.manual_seed(seed)
+    loss, _ = policy.forward(dict(batch))
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+    return loss.detach(), grads
+
+
+def _assert_same_training(policy, batch: dict, double: bool = False) -> None:
+    """Loss and every gradient. ``double``: in float64, where the two summation orders agree to ~1e-12, so
+    that a real difference (a token leaking into another's state) cannot hide in float32 rounding (a few
+    1e-6 on caat_act's gradients); caat_diffusion and caat_pi0 compute parts in float32 by design."""
+    tolerance = {"rtol": 0.0, "atol": 1e-10} if double else TOLERANCE
+    if double:
+        policy.double()
+        batch = {
+            k: v.double() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in batch.items()
+        }
+    packed_loss, packed_grads = _loss_and_grads(policy, batch, pack=True)
+    loss, grads = _loss_and_grads(policy, batch, pack=False)
+    policy.float()
+    torch.testing.assert_close(packed_loss, loss, **tolerance)
+    assert packed_grads.keys() == grads.keys() and len(grads) > 10
+    for name in grads:
+        torch.testing.assert_close(
+            packed_grads[name], grads[name], **tolerance, msg=lambda m, n=name: f"{n}: {m}"
+        )
+
+
+@pytest.mark.parametrize("fusion", ["caat", "concat", "gate"])
+@pytest.mark.parametrize("pattern", ["-qa", "---"])
+def test_caat_act_packed_equals_unpacked(fusion, pattern):
+    policy = act_policy(fusion=fusion, dropout=0.0, reference_mode="key", reference_keys=["ref_l", "ref_r"])
+    batch = _touch(act_batch(3, references=True), pattern)
+    _assert_same_training(policy, batch, double=True)
+    policy.eval()
+    for rows in (slice(None), slice(1, 2)):  # batch 3 (padding) and batch 1 (no mask at all)
+        obs = {k: v[rows] if v.ndim else v for k, v in batch.items() if not k.startswith("action")}
+        actions = []
+        for pack in (True, False):
+            policy.config.pack_kept_tactile_tokens = pack
+            policy.reset()
+            actions.append(policy.predict_action_chunk(obs))
+        torch.testing.assert_close(actions[0], actions[1], **TOLERANCE)
+
+
+@pytest.mark.parametrize("fusion", ["caat", "concat", "gate"])
+@pytest.mark.parametrize("pattern", ["-qa", "---"])
+def test_caat_diffusion_packed_equals_unpacked(fusion, pattern):
+    from caat_diffusion_test_utils import model_batch, tiny_config
+
+    from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import CAATDiffusionPolicy
+
+    torch.manual_seed(0)
+    config = tiny_config(
+        fusion=fusion,
+        dropout=0.0,
+        num_train_timesteps=4,
+        reference_mode="key",
+        reference_keys=["ref_l", "ref_r"],
+    )
+    policy = CAATDiffusionPolicy(config)
+    batch = _touch(model_batch(3), pattern, history=True)
+    _assert_same_training(policy, batch)
+    policy.eval()
+    obs = {k: v for k, v in batch.items() if not k.startswith("action")}
+    noise = torch.randn(3, config.horizon, policy.config.action_feature.shape[0])
+    actions = []
+    for pack in (True, False):
+        policy.config.pack_kept_tactile_tokens = pack
+        torch.manual_seed(1)  # DDPM draws fresh noise at every denoising step
+        actions.append(policy.predict_action_chunk(dict(obs), noise=noise))
+    torch.testing.assert_close(actions[0], actions[1], **TOLERANCE)
+
+
+@pytest.mark.parametrize("fusion", ["caat", "concat", "gate"])
+@pytest.mark.parametrize("pattern", ["-qa", "---"])
+def test_caat_pi0_packed_equals_unpacked(tokenizer, fusion, pattern):
+    from caat_pi0_test_utils import tiny_caat_config
+    from test_caat_pi0 import model_inputs, prepared
+
+    from lerobot_caat.policies.caat_pi0.modeling_caat_pi0 import CAATPI0Policy
+
+    torch.manual_seed(0)
+    policy = CAATPI0Policy(tiny_caat_config(tokenizer, fusion=fusion))
+    with torch.no_grad():  # blend the CAAT readout in fully, so that it matters
+        policy.model.caat.readout_blend.weight.fill_(1.0)
+    batch = _touch(prepared(policy.config, batch_size=3), pattern)
+    chunk = policy.config.chunk_size
+    batch["action"] = torch.randn(3, chunk, 4)
+    batch["action_is_pad"] = torch.zeros(3, chunk, dtype=torch.bool)
+    _assert_same_training(policy, batch)
+    policy.eval()
+    noise = torch.randn(3, chunk, policy.config.max_action_dim)
+    actions = []
+    for pack in (True, False):
+        policy.config.pack_kept_tactile_tokens = pack
+        with torch.no_grad():
+            actions.append(policy.model.sample_actions(*model_inputs(policy, batch), noise=noise))
+    torch.testing.assert_close(actions[0], actions[1], **TOLERANCE)
