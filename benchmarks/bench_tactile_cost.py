@@ -1,0 +1,212 @@
+"""What touch costs, on batches of a real collected dataset: tactile policies against camera-only, CAAT
+against concat, per training step and per chunk prediction at batch 1.
+
+One process builds, from one config file and one dataset exactly as ``lerobot-train`` does (``make_policy``,
+``make_pre_post_processors``, the dataset's stats and delta timestamps):
+
+- ``camera only``: the same policy type with ``use_tactile=false``;
+- one tactile policy (built with ``fusion=gate`` so that every fusion mode can run) whose ``config.fusion``
+  is switched per call: ``concat``, ``gate``, ``caat`` share weights and memory, so their ratios measure
+  the modes, not two differently initialised objects.
+
+Training batches are drawn once (fixed seed) from the dataset and preprocessed by each policy's own
+preprocessor, so the real keep ratio of Dynamic Tactile Masking is what the model sees; round r uses batch
+r for every variant (paired). Chunk prediction replays one episode's frames in order at batch 1 (the
+episode reference is captured once, as in a rollout). Variants run once per round in a fresh random order
+(``benchmarks/timing.py``); the tables report medians and ratios.
+
+    python benchmarks/bench_tactile_cost.py --dataset-root outputs/bench/data/LiftBottle-v0_150ep_seed0 \\
+        --config configs/caat_act_cpu.json [--batch 16] [--rounds 15] [--set tactile_token_grid=[4,4]]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import platform
+import statistics
+import subprocess
+from datetime import UTC, datetime
+from pathlib import Path
+
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+from timing import run_interleaved, timed
+
+import lerobot_caat  # noqa: F401
+
+FUSIONS = ("concat", "gate", "caat")
+
+
+def parse_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def build(policy_json: dict, overrides: dict, meta: LeRobotDatasetMetadata, device: str):
+    fields = {**policy_json, **overrides, "device": device}
+    policy_type = fields.pop("type")
+    cfg = PreTrainedConfig.get_choice_class(policy_type)(**fields)
+    policy = make_policy(cfg, ds_meta=meta)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    return cfg, policy, pre
+
+
+def draw_batches(ds: LeRobotDataset, batch_size: int, count: int, seed: int) -> list[dict]:
+    loader = torch.utils.data.DataLoader(
+        ds,
+        batch_size=batch_size,
+        shuffle=True,
+        num_workers=0,
+        drop_last=True,
+        generator=torch.Generator().manual_seed(seed),
+    )
+    batches, it = [], iter(loader)
+    for _ in range(count):
+        batches.append(next(it))
+    return batches
+
+
+def episode_frames(ds_plain: LeRobotDataset, episode: int, count: int) -> list[dict]:
+    """The first ``count`` frames of ``episode`` as batch-1 observations (no action keys)."""
+    start = int(ds_plain.meta.episodes["dataset_from_index"][episode])
+    frames = []
+    for i in range(start, start + count):
+        item = ds_plain[i]
+        frames.append(
+            {
+                k: (v.unsqueeze(0) if isinstance(v, torch.Tensor) else [v])
+                for k, v in item.items()
+                if k.startswith("observation.") or k == "task"
+            }
+        )
+    return frames
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset-root", required=True)
+    ap.add_argument("--config", default="configs/caat_act_cpu.json")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--episode", type=int, default=0, help="episode replayed for the batch-1 chunk timing")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--fusions", nargs="*", default=list(FUSIONS), choices=FUSIONS)
+    ap.add_argument("--set", nargs="*", default=[], help="policy field overrides, e.g. dim_model=256")
+    ap.add_argument("--json", default=None, help="also write the medians to this file")
+    args = ap.parse_args()
+
+    policy_json = json.loads(Path(args.config).read_text())["policy"]
+    for item in args.set:
+        key, value = item.split("=", 1)
+        policy_json[key] = parse_value(value)
+    meta = LeRobotDatasetMetadata("local/bench", root=args.dataset_root)
+
+    torch.manual_seed(0)
+    cam_cfg, cam_policy, cam_pre = build(policy_json, {"use_tactile": False}, meta, args.device)
+    torch.manual_seed(0)
+    tac_cfg, tac_policy, tac_pre = build(policy_json, {"fusion": "gate"}, meta, args.device)
+    ds = LeRobotDataset(
+        "local/bench", root=args.dataset_root, delta_timestamps=resolve_delta_timestamps(tac_cfg, meta)
+    )
+    n_batches = args.warmup + args.rounds
+    raw = draw_batches(ds, args.batch, n_batches, seed=0)
+    # Observation history (diffusion's n_obs_steps) in the replayed frames too.
+    obs_delta = {k: v for k, v in (resolve_delta_timestamps(tac_cfg, meta) or {}).items() if k != "action"}
+    ds_obs = LeRobotDataset("local/bench", root=args.dataset_root, delta_timestamps=obs_delta or None)
+    chunk_size = getattr(tac_cfg, "n_action_steps", 1)
+    frames = episode_frames(ds_obs, args.episode, n_batches * max(1, chunk_size))
+
+    policies = {"camera only": (cam_policy, cam_pre), "tactile": (tac_policy, tac_pre)}
+    processed = {name: [pre(dict(b)) for b in raw] for name, (_, pre) in policies.items()}
+    keep_ratios = []
+    optims = {name: torch.optim.AdamW(p.parameters(), lr=1e-5) for name, (p, _) in policies.items()}
+    variants_of = {"camera only": "camera only", **{f: "tactile" for f in args.fusions}}
+    counters = {name: 0 for name in variants_of}
+    frame_counters = {name: 0 for name in variants_of}
+
+    def use(name: str):
+        owner = variants_of[name]
+        policy = policies[owner][0]
+        if owner == "tactile":
+            policy.config.fusion = name
+        return owner, policy
+
+    def train_step(name: str) -> None:
+        owner, policy = use(name)
+        policy.train()
+        batch = processed[owner][counters[name] % n_batches]
+        counters[name] += 1
+        loss, metrics = policy.forward(batch)
+        optims[owner].zero_grad()
+        loss.backward()
+        optims[owner].step()
+        if name == "caat" and "tactile_keep_ratio" in metrics:
+            keep_ratios.append(metrics["tactile_keep_ratio"])
+
+    def chunk(name: str) -> None:
+        # One chunk prediction on the next frame of the replayed episode (reference captured at its start).
+        owner, policy = use(name)
+        policy.eval()
+        i = frame_counters[name] % len(frames)
+        frame_counters[name] += 1
+        if i == 0:
+            policy.reset()
+        policy.predict_action_chunk(policies[owner][1](dict(frames[i])))
+
+    def preprocess(owner: str) -> None:
+        policies[owner][1](dict(raw[counters[owner] % n_batches]))
+
+    sync = (lambda: torch.cuda.synchronize()) if args.device.startswith("cuda") else (lambda: None)
+    variants = {}
+    for name in variants_of:
+        variants[f"{name} | train"] = timed(functools.partial(train_step, name), sync)
+        variants[f"{name} | chunk"] = timed(functools.partial(chunk, name), sync)
+    for owner in policies:
+        counters.setdefault(owner, 0)
+        variants[f"{owner} | preprocess"] = timed(functools.partial(preprocess, owner), sync)
+    samples = run_interleaved(variants, args.rounds, args.warmup)
+    med = {k: statistics.median(v) * 1000 for k, v in samples.items()}
+
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
+    except OSError:
+        commit = "?"
+    stamp = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
+    print(
+        f"\n{stamp} | {platform.processor() or platform.machine()} | torch {torch.__version__} | "
+        f"threads {torch.get_num_threads()} | device {args.device} | commit {commit} | {args.config} "
+        f"{' '.join(args.set)} | batch {args.batch} | {args.rounds} rounds | "
+        f"caat train keep ratio {statistics.mean(keep_ratios) if keep_ratios else float('nan'):.3f}\n"
+    )
+    cam_train, cam_chunk = med["camera only | train"], med["camera only | chunk"]
+    base = args.fusions[0] if "concat" not in args.fusions else "concat"
+    print(f"| variant | train step (ms) | vs camera | vs {base} | chunk B=1 (ms) | vs camera | vs {base} |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name in variants_of:
+        t, c = med[f"{name} | train"], med[f"{name} | chunk"]
+        bt, bc = med[f"{base} | train"], med[f"{base} | chunk"]
+        print(
+            f"| {name} | {t:.1f} | {t / cam_train:.2f} | {t / bt:.3f} | {c:.2f} | {c / cam_chunk:.2f} | {c / bc:.3f} |"
+        )
+    print(
+        f"\npreprocessor per training batch: camera only {med['camera only | preprocess']:.1f} ms, "
+        f"tactile {med['tactile | preprocess']:.1f} ms"
+    )
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps({"stamp": stamp, "commit": commit, "args": vars(args), "median_ms": med}, indent=1)
+        )
+
+
+if __name__ == "__main__":
+    main()
