@@ -3,6 +3,7 @@
 Usage::
 
     python benchmarks/bench_envs.py speed                       # env steps/s (96^2 camera + 2x 64^2 tactile)
+    python benchmarks/bench_envs.py speed --tactile_format rgb taxels   # both tactile forms, one after another
     python benchmarks/bench_envs.py experts --seeds 50          # expert vs touch-blind success per task
     python benchmarks/bench_envs.py collect --episodes 150      # lerobot-caat-collect wall time (default workers)
 """
@@ -43,16 +44,21 @@ def run_episode(env, seed: int, touch_blind: bool, blind_grip: float | None = No
 def bench_speed(args: argparse.Namespace) -> None:
     from lerobot_caat.envs.tactile_env import CaatTactileEnv
 
-    print("| task | steps/s (expert rollouts, 1 process) | ms/step |\n|---|---|---|")
+    # CPU time of this process next to wall time: on a shared machine the wall time also counts other jobs.
+    print("| task | tactile format | steps/s (expert rollouts, 1 process) | ms/step | CPU ms/step |")
+    print("|---|---|---|---|---|")
     for task in args.tasks:
-        env = CaatTactileEnv(task)
-        run_episode(env, 0, False)  # warm-up (renderer creation)
-        n, t0 = 0, time.perf_counter()
-        for seed in range(args.episodes):
-            n += run_episode(env, seed, False)["steps"]
-        dt = time.perf_counter() - t0
-        print(f"| {task} | {n / dt:.0f} | {1000 * dt / n:.2f} |")
-        env.close()
+        for fmt in args.tactile_format:
+            env = CaatTactileEnv(task, tactile_format=fmt)
+            run_episode(env, 0, False)  # warm-up (renderer creation)
+            n, t0, c0 = 0, time.perf_counter(), time.process_time()
+            for seed in range(args.episodes):
+                n += run_episode(env, seed, False)["steps"]
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            print(
+                f"| {task} | {fmt} | {n / dt:.0f} | {1000 * dt / n:.2f} | {1000 * dc / n:.2f} |", flush=True
+            )
+            env.close()
 
 
 def bench_experts(args: argparse.Namespace) -> None:
@@ -61,7 +67,9 @@ def bench_experts(args: argparse.Namespace) -> None:
     print("| task | expert success | touch-blind success | touch-use metric (expert / blind) |")
     print("|---|---|---|---|")
     for task in args.tasks:
-        env = CaatTactileEnv(task, contact_at_start=args.contact_at_start)
+        env = CaatTactileEnv(
+            task, contact_at_start=args.contact_at_start, tactile_format=args.tactile_format[0]
+        )
         res = {}
         for blind in (False, True):
             infos = [run_episode(env, s, blind) for s in range(args.seeds)]
@@ -132,6 +140,9 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--grips", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
     p.add_argument("--contact_at_start", type=lambda s: s.lower() == "true", default=None)
+    # speed: every form given is timed; experts: the first one (the experts act on privileged state, so their
+    # success does not depend on it)
+    p.add_argument("--tactile_format", nargs="+", choices=["rgb", "taxels"], default=["rgb"])
     args = p.parse_args()
     {"speed": bench_speed, "experts": bench_experts, "sweep": bench_blind_sweep, "collect": bench_collect}[
         args.mode

@@ -12,6 +12,10 @@ ramped across physics substeps.
 
 Observation: ``{"pixels": {"front", "tactile_left", "tactile_right"}: uint8 HWC RGB, "agent_pos": float32
 (7,)}`` with ``agent_pos = [x, y, z, yaw, left finger closure, right finger closure, grip command]``.
+With ``tactile_format="taxels"`` the tactile images are replaced by top-level float32 arrays
+``"tactile.tactile_left"`` / ``"tactile.tactile_right"`` (3, rows, cols: depth, shear x, shear y in mm) and
+``"tactile.wrench_left"`` / ``"tactile.wrench_right"`` (6,: force N, torque N m in the pad frame); see
+``docs/envs.md``, "Taxel form".
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from lerobot_caat.envs.constants import (
     CONTROL_HZ,
     FINGER_OPEN,
     GEL_OFFSET,
+    GEL_SHEAR_MM_PER_N,
     MAX_GRIP_FORCE,
     MAX_GRIP_STEP,
     MAX_POS_STEP,
@@ -36,9 +41,15 @@ from lerobot_caat.envs.constants import (
     N_SUBSTEPS,
     PAD_HALF,
     PHYSICS_DT,
+    SHEAR_FULL_DEPTH_MM,
     STATE_DIM,
+    TACTILE_OBS_GROUP,
     TACTILE_SENSORS,
+    TAXEL_MM_PER_LEVEL,
+    WRENCH_SENSORS,
     check_resolution,
+    check_tactile_format,
+    taxel_grid,
 )
 
 configure_mujoco_gl()
@@ -233,6 +244,9 @@ class PadReading:
     )  # N, (horizontal, vertical-up) in pad frame
     slip: float = 0.0  # mean slip speed over the patch (m/s)
     depth: np.ndarray | None = None  # (rows, cols) indentation (m), row 0 = top
+    # force (N) and torque (N m, about the sensing-face centre) on the pad, in the pad frame: x = image right,
+    # y = image down, z = into the pad (the direction the object presses it)
+    wrench: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
 
 class CaatTactileEnv(gym.Env):
@@ -254,6 +268,7 @@ class CaatTactileEnv(gym.Env):
         visualization_height: int = 256,
         visualization_width: int = 256,
         render_tactile: bool = False,
+        tactile_format: str = "rgb",
     ) -> None:
 
         self.task_name = task
@@ -272,6 +287,8 @@ class CaatTactileEnv(gym.Env):
         # render(): the scene alone (False, the plain gym frame) or the scene with a side panel of the two
         # tactile images and the pads' contact state (True; LeRobot's env config turns it on for eval videos).
         self.render_tactile = bool(render_tactile)
+        # "rgb": GelSight-like images; "taxels": the raw taxel arrays and pad wrenches (docs/envs.md).
+        self.tactile_format = check_tactile_format("tactile_format", tactile_format)
         self.contact_at_start_default = contact_at_start
         self.noise_std = float(tactile_noise_std)
         self.drift_std = float(tactile_drift_std)
@@ -293,13 +310,15 @@ class CaatTactileEnv(gym.Env):
         self.pads = [PadReading(), PadReading()]
         self.step_count = 0
         self.contact_at_start = False
-        # The tactile images of the last observation, so render() shows what the policy was given.
+        # The tactile images (or taxel arrays) of the last observation, so render() shows what the policy was
+        # given.
         self._last_tactile: dict[str, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ construction steps
     def _build_model(self) -> None:
         """The MuJoCo model of the gripper and the task's objects, and the addresses the env reads."""
-        taxels = (int(np.clip(self.tac_w // 2, 12, 48)), int(np.clip(self.tac_h // 2, 12, 48)))
+        rows, cols = taxel_grid(self.tac_h, self.tac_w)
+        taxels = (cols, rows)
         offscreen = max(self.obs_h, self.obs_w, self.vis_h, self.vis_w)
         self.model = mujoco.MjModel.from_xml_string(
             build_model_xml(self.task_spec.objects_xml(), taxels, offscreen)
@@ -315,15 +334,28 @@ class CaatTactileEnv(gym.Env):
         self.gripper_bodies = {m.body("hand").id, *self.finger_bodies}
         self._sensor_adr = [m.sensor(s).adr[0] for s in TACTILE_SENSORS]
         self._sensor_dim = [m.sensor(s).dim[0] for s in TACTILE_SENSORS]
+        self._tacframe_geoms = [m.geom("tacframe_left").id, m.geom("tacframe_right").id]
         self._build_taxel_maps()
 
     def _observation_space(self) -> spaces.Dict:
         img = spaces.Box(0, 255, (self.obs_h, self.obs_w, 3), np.uint8)
-        tac = spaces.Box(0, 255, (self.tac_h, self.tac_w, 3), np.uint8)
+        state = spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
+        if self.tactile_format == "rgb":
+            tac = spaces.Box(0, 255, (self.tac_h, self.tac_w, 3), np.uint8)
+            return spaces.Dict(
+                {
+                    "pixels": spaces.Dict({"front": img, "tactile_left": tac, "tactile_right": tac}),
+                    "agent_pos": state,
+                }
+            )
+        taxels = spaces.Box(-np.inf, np.inf, (3, *taxel_grid(self.tac_h, self.tac_w)), np.float32)
+        wrench = spaces.Box(-np.inf, np.inf, (6,), np.float32)
         return spaces.Dict(
             {
-                "pixels": spaces.Dict({"front": img, "tactile_left": tac, "tactile_right": tac}),
-                "agent_pos": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+                "pixels": spaces.Dict({"front": img}),
+                "agent_pos": state,
+                **{f"{TACTILE_OBS_GROUP}.{s}": taxels for s in TACTILE_SENSORS},
+                **{f"{TACTILE_OBS_GROUP}.{w}": wrench for w in WRENCH_SENSORS},
             }
         )
 
@@ -421,6 +453,8 @@ class CaatTactileEnv(gym.Env):
             r = PadReading()
             closing = np.array([-np.sin(yaw), np.cos(yaw), 0.0]) * (1 if k == 0 else -1)  # pad outward normal
             total = np.zeros(3)
+            torque = np.zeros(3)  # about the sensing-face centre (the tactile plate's centre), world frame
+            origin = d.geom_xpos[self._tacframe_geoms[k]]
             for i in range(d.ncon):
                 c = d.contact[i]
                 if c.geom1 != pad and c.geom2 != pad:
@@ -435,10 +469,16 @@ class CaatTactileEnv(gym.Env):
                 if c.geom2 == pad:
                     fw = -fw  # make it the force exerted BY the pad on the object
                 total -= fw  # force on the pad
+                # torque on the pad: lever arm of the contact point plus the contact's own (torsional) torque
+                tw = c.frame.reshape(3, 3).T @ f6[3:]
+                torque += np.cross(c.pos - origin, -fw) + (tw if c.geom2 == pad else -tw)
             # normal force pushes the pad outward (along +closing direction of its own outward normal)
             r.normal_force = float(max(0.0, total @ closing))
             h = float(total @ horiz_axis) * self._pad_horiz_sign[k]
             r.shear = np.array([h, float(total[2])])
+            # pad frame rows: x = pad horizontal (image right), y = down (image rows), z = into the pad
+            rot = np.stack([horiz_axis * self._pad_horiz_sign[k], [0.0, 0.0, -1.0], closing])
+            r.wrench = np.concatenate([rot @ total, rot @ torque])
             # tactile depth map
             row, col, nr, nc = self._taxel_index[k]
             raw = d.sensordata[self._sensor_adr[k] : self._sensor_adr[k] + self._sensor_dim[k]]
@@ -472,8 +512,36 @@ class CaatTactileEnv(gym.Env):
             )
         return out
 
+    def _taxel_arrays(self) -> dict[str, np.ndarray]:
+        """Taxel-form touch: per sensor (3, rows, cols) float32 [depth, shear x, shear y] (mm) plus noise and
+        drift, and per pad the (6,) contact wrench (noiseless); keyed by sensor / wrench name."""
+        out = {}
+        for k, s in enumerate(TACTILE_SENSORS):
+            p = self.pads[k]
+            depth_mm = p.depth * 1000.0
+            # the markers' rule in mm: the pad's tangential force displaces each taxel in proportion to its
+            # indentation (image axes: x right, y down), so an untouched taxel never moves
+            shear = np.array([p.shear[0], -p.shear[1]]) * GEL_SHEAR_MM_PER_N
+            weight = np.clip(depth_mm / SHEAR_FULL_DEPTH_MM, 0.0, 1.0)
+            arr = np.concatenate([depth_mm[None], weight[None] * shear[:, None, None]]).astype(np.float32)
+            arr += (self._drift[k] * TAXEL_MM_PER_LEVEL).astype(np.float32)[:, None, None]
+            if self.noise_std > 0:
+                std = self.noise_std * TAXEL_MM_PER_LEVEL
+                arr += self._noise_rng.normal(0.0, std, size=arr.shape).astype(np.float32)
+            out[s] = arr
+        for k, w in enumerate(WRENCH_SENSORS):
+            out[w] = self.pads[k].wrench.astype(np.float32)
+        return out
+
     def tactile_reference(self) -> dict[str, np.ndarray]:
-        """No-contact reference image per sensor (noiseless, drift-free), uint8 HWC RGB."""
+        """No-contact reference per sensor (noiseless, drift-free). RGB form: uint8 HWC image per sensor;
+        taxel form: float32 zeros of shape (3, rows, cols) per sensor and (6,) per wrench."""
+        if self.tactile_format == "taxels":
+            grid = taxel_grid(self.tac_h, self.tac_w)
+            return {
+                **{s: np.zeros((3, *grid), np.float32) for s in TACTILE_SENSORS},
+                **{w: np.zeros(6, np.float32) for w in WRENCH_SENSORS},
+            }
         ref = self.gel.reference()
         return {s: ref.copy() for s in TACTILE_SENSORS}
 
@@ -484,10 +552,15 @@ class CaatTactileEnv(gym.Env):
         return self._renderer.render().copy()
 
     def _obs(self) -> dict[str, Any]:
+        state = np.concatenate([self.hand_pos, [self.hand_yaw], self.finger_closure, [self.grip_command]])
+        state = state.astype(np.float32)
+        if self.tactile_format == "taxels":
+            self._last_tactile = self._taxel_arrays()
+            touch = {f"{TACTILE_OBS_GROUP}.{k}": v for k, v in self._last_tactile.items()}
+            return {"pixels": {"front": self._camera()}, "agent_pos": state, **touch}
         self._last_tactile = self._tactile_images()
         pixels = {"front": self._camera(), **self._last_tactile}
-        state = np.concatenate([self.hand_pos, [self.hand_yaw], self.finger_closure, [self.grip_command]])
-        return {"pixels": pixels, "agent_pos": state.astype(np.float32)}
+        return {"pixels": pixels, "agent_pos": state}
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -502,7 +575,10 @@ class CaatTactileEnv(gym.Env):
         self._target[4] = -0.5
         self.step_count = 0
         self._noise_rng = np.random.default_rng(int(noise_seed))
-        self._drift = self._noise_rng.uniform(-2.0, 2.0, size=(2, 3))
+        # RGB: a random illumination offset per episode; taxels: the sensor is tared (zero) at reset and only
+        # the random walk drifts, so a no-contact pad reads exactly 0 with noise and drift off
+        rgb = self.tactile_format == "rgb"
+        self._drift = self._noise_rng.uniform(-2.0, 2.0, size=(2, 3)) if rgb else np.zeros((2, 3))
         self.task_spec.reset(np.random.default_rng(int(task_seed)), self.contact_at_start)
         self._finish_physics_step()
         obs = self._obs()
@@ -571,9 +647,10 @@ class CaatTactileEnv(gym.Env):
         """(vis_h, vis_h // 2, 3): left pad above right pad, each framed green while in contact."""
         side = self.vis_h // 2
         tiles = []
+        frames = self._last_tactile or self.tactile_reference()
         for k, s in enumerate(TACTILE_SENSORS):
-            frames = self._last_tactile or self.tactile_reference()
-            tile = cv2.resize(frames[s], (side, side), interpolation=cv2.INTER_NEAREST)
+            image = frames[s] if self.tactile_format == "rgb" else self._depth_tile(frames[s][0])
+            tile = cv2.resize(image, (side, side), interpolation=cv2.INTER_NEAREST)
             contact = self.pads[k].contact
             colour = (40, 220, 60) if contact else (110, 110, 110)
             border = max(2, side // 32)
@@ -588,6 +665,12 @@ class CaatTactileEnv(gym.Env):
         if panel.shape[0] < self.vis_h:  # odd visualisation height
             panel = np.pad(panel, ((0, self.vis_h - panel.shape[0]), (0, 0), (0, 0)))
         return panel
+
+    @staticmethod
+    def _depth_tile(depth_mm: np.ndarray) -> np.ndarray:
+        """Taxel depth map (mm) as an RGB heat map on a fixed 0-1.5 mm scale (render() in taxel form)."""
+        level = np.clip(depth_mm / 1.5 * 255.0, 0, 255).astype(np.uint8)
+        return cv2.cvtColor(cv2.applyColorMap(level, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
 
     def close(self) -> None:
         for r in (self._renderer, self._vis_renderer):

@@ -18,6 +18,11 @@ dataset does nothing; different settings (or a dataset not written here) are ref
 
 Saved alongside the data: one no-contact reference image per tactile sensor at
 ``<root>/meta/tactile_reference/<sensor>.png`` (for the policy's ``image`` reference mode).
+
+``--env.tactile_format=taxels`` records the taxel form instead of the tactile images:
+``observation.tactile.tactile_left`` / ``_right`` (float32 (3, rows, cols): depth, shear x, shear y in mm) and
+``observation.tactile.wrench_left`` / ``_right`` (float32 (6,): force N, torque N m in the pad frame), with
+the no-contact baselines (zeros) as ``<root>/meta/tactile_reference/<name>.npy`` (docs/envs.md, "Taxel form").
 """
 
 import json
@@ -41,7 +46,14 @@ from lerobot.configs import parser  # noqa: E402
 from lerobot_caat.envs.configuration_caat_tactile import (  # noqa: E402
     CAMERAS,
     TACTILE_SENSORS,
+    WRENCH_SENSORS,
     CaatTactileEnvConfig,
+)
+from lerobot_caat.envs.constants import (  # noqa: E402
+    TACTILE_OBS_GROUP,
+    TAXEL_AXES,
+    WRENCH_NAMES,
+    taxel_grid,
 )
 
 logger = logging.getLogger(__name__)
@@ -106,16 +118,27 @@ def expert_seed(seed: int, index: int) -> int:
     return (seed * 1_000_003 + index * 7919 + 12345) % (2**31)
 
 
+def _touch_keys(tactile_format: str) -> tuple[str, ...]:
+    """The per-sensor touch arrays of a collection: tactile images, or taxel arrays and pad wrenches."""
+    return TACTILE_SENSORS if tactile_format == "rgb" else (*TACTILE_SENSORS, *WRENCH_SENSORS)
+
+
 def run_expert_episode(env, env_seed: int, exp_seed: int, max_steps: int, touch_blind: bool = False) -> dict:
-    """Roll out the scripted expert; returns per-frame arrays (obs_t, action_t pairs) and the outcome."""
+    """Roll out the scripted expert; returns per-frame arrays (obs_t, action_t pairs) and the outcome.
+
+    The touch arrays are keyed by sensor name (``tactile_left``, ...; taxel form: also ``wrench_left``, ...)."""
     obs, info = env.reset(seed=env_seed)
     expert = env.task_spec.make_expert(exp_seed, touch_blind=touch_blind)
-    frames: dict[str, list] = {k: [] for k in (*CAMERAS, *TACTILE_SENSORS, "state", "action", "contact")}
+    fmt = getattr(env, "tactile_format", "rgb")
+    touch = _touch_keys(fmt)
+    frames: dict[str, list] = {k: [] for k in (*CAMERAS, *touch, "state", "action", "contact")}
     success = False
     for _ in range(max_steps):
         action = expert.act(obs)
-        for k in (*CAMERAS, *TACTILE_SENSORS):
+        for k in CAMERAS:
             frames[k].append(obs["pixels"][k])
+        for k in touch:
+            frames[k].append(obs["pixels"][k] if fmt == "rgb" else obs[f"{TACTILE_OBS_GROUP}.{k}"])
         frames["state"].append(obs["agent_pos"])
         frames["action"].append(action)
         frames["contact"].append(info["contact"])
@@ -183,26 +206,48 @@ def dataset_features(env_cfg: CaatTactileEnvConfig, video: bool) -> dict[str, di
             "names": ["height", "width", "channels"],
         },
     }
-    for s in TACTILE_SENSORS:
-        feats[f"observation.images.{s}"] = {
-            "dtype": vis,
-            "shape": (env_cfg.tactile_height, env_cfg.tactile_width, 3),
-            "names": ["height", "width", "channels"],
-        }
+    if env_cfg.tactile_format == "rgb":
+        for s in TACTILE_SENSORS:
+            feats[f"observation.images.{s}"] = {
+                "dtype": vis,
+                "shape": (env_cfg.tactile_height, env_cfg.tactile_width, 3),
+                "names": ["height", "width", "channels"],
+            }
+    else:
+        grid = taxel_grid(env_cfg.tactile_height, env_cfg.tactile_width)
+        for s in TACTILE_SENSORS:
+            feats[_dataset_key(s, "taxels")] = {"dtype": "float32", "shape": (3, *grid), "names": TAXEL_AXES}
+        for w in WRENCH_SENSORS:
+            feats[_dataset_key(w, "taxels")] = {"dtype": "float32", "shape": (6,), "names": WRENCH_NAMES}
     feats["observation.state"] = {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES}
     feats["action"] = {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": ACTION_NAMES}
     feats["observation.contact"] = {"dtype": "float32", "shape": (2,), "names": ["left", "right"]}
     return feats
 
 
+def _dataset_key(name: str, tactile_format: str) -> str:
+    """Dataset key of a touch array: the image key, or the taxel form's ``observation.tactile.<name>``."""
+    return (
+        f"observation.images.{name}" if tactile_format == "rgb" else f"observation.{TACTILE_OBS_GROUP}.{name}"
+    )
+
+
 def save_tactile_references(root: Path, env_cfg: CaatTactileEnvConfig) -> dict[str, Path]:
-    """Write the no-contact reference image of each tactile sensor to ``meta/tactile_reference/<s>.png``."""
+    """Write the no-contact reference of each tactile sensor to ``meta/tactile_reference/<s>.png`` (RGB form),
+    or the taxel form's baselines (float32 zeros, also one per wrench) to ``meta/tactile_reference/<s>.npy``."""
     import cv2
 
     from lerobot_caat.envs.tactile_env import GelSightRenderer
 
     out_dir = root / "meta" / "tactile_reference"
     out_dir.mkdir(parents=True, exist_ok=True)
+    if env_cfg.tactile_format != "rgb":
+        feats = dataset_features(env_cfg, video=False)
+        paths = {}
+        for s in _touch_keys(env_cfg.tactile_format):
+            paths[s] = out_dir / f"{s}.npy"
+            np.save(paths[s], np.zeros(feats[_dataset_key(s, env_cfg.tactile_format)]["shape"], np.float32))
+        return paths
     ref = GelSightRenderer(env_cfg.tactile_height, env_cfg.tactile_width).reference()
     paths = {}
     for s in TACTILE_SENSORS:
@@ -233,7 +278,9 @@ def build_dataset(cfg: CollectConfig, root: Path, staged: list[Path]) -> Any:
         with np.load(path) as z:
             arrays = {k: z[k] for k in z.files if k != "meta"}
         for t in range(len(arrays["action"])):
-            frame = {f"observation.images.{k}": arrays[k][t] for k in (*CAMERAS, *TACTILE_SENSORS)}
+            frame = {f"observation.images.{k}": arrays[k][t] for k in CAMERAS}
+            for k in _touch_keys(cfg.env.tactile_format):
+                frame[_dataset_key(k, cfg.env.tactile_format)] = arrays[k][t]
             frame["observation.state"] = arrays["state"][t].astype(np.float32)
             frame["action"] = arrays["action"][t].astype(np.float32)
             frame["observation.contact"] = arrays["contact"][t].astype(np.float32)
@@ -260,6 +307,9 @@ def _staging_signature(cfg: CollectConfig) -> dict:
     env.pop("features_map", None)
     # Only changes render() (eval videos), never the recorded data; collections made before it existed match.
     env.pop("render_tactile", None)
+    # Recorded only when not the default, so RGB collections (and those made before the option) match.
+    if env.get("tactile_format") == "rgb":
+        env.pop("tactile_format")
     return {"version": STAGING_VERSION, "env": env, "seed": cfg.seed, "touch_blind": cfg.expert_touch_blind}
 
 
@@ -274,6 +324,9 @@ def _finished_dataset_differences(cfg: CollectConfig, root: Path) -> str:
     if not path.exists():
         return f"not written by lerobot-caat-collect: no {COLLECT_RECORD}"
     old, new = json.loads(path.read_text()), json.loads(json.dumps(_collection_record(cfg), sort_keys=True))
+    for record in (old, new):  # a record without it is an RGB collection: name the difference as such
+        if isinstance(record.get("env"), dict):
+            record["env"].setdefault("tactile_format", "rgb")
     keys = sorted(k for k in {*old, *new} if old.get(k) != new.get(k))
     if "env" in keys:
         keys.remove("env")
