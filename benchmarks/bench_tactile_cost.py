@@ -17,6 +17,9 @@ episode reference is captured once, as in a rollout). Variants run once per roun
 
     python benchmarks/bench_tactile_cost.py --dataset-root outputs/bench/data/LiftBottle-v0_150ep_seed0 \\
         --config configs/caat_act_cpu.json [--batch 16] [--rounds 15] [--set tactile_token_grid=[4,4]]
+
+With ``--set freeze_tactile_encoder=true cache_tactile_features=true`` the feature cache is filled over every
+timed batch first, so the train steps measure a later epoch (every frame cached).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 from timing import run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
+from lerobot_caat.core.tactile_tokenizer import CAATModule
 
 FUSIONS = ("concat", "gate", "caat")
 
@@ -126,6 +130,16 @@ def main() -> None:
 
     policies = {"camera only": (cam_policy, cam_pre), "tactile": (tac_policy, tac_pre)}
     processed = {name: [pre(dict(b)) for b in raw] for name, (_, pre) in policies.items()}
+    if getattr(tac_cfg, "cache_tactile_features", False):
+        # Steady state of a later epoch: every timed batch's frames are already in the feature cache.
+        tac_policy.train()
+        with torch.no_grad():
+            for batch in processed["tactile"]:
+                tac_policy.forward(dict(batch))
+        caat = next(m for m in tac_policy.modules() if isinstance(m, CAATModule))
+        print(
+            f"feature cache filled: {len(caat.feature_cache)} frames, {caat.feature_cache.nbytes / 2**20:.1f} MiB"
+        )
     keep_ratios = []
     optims = {name: torch.optim.AdamW(p.parameters(), lr=1e-5) for name, (p, _) in policies.items()}
     variants_of = {"camera only": "camera only", **{f: "tactile" for f in args.fusions}}

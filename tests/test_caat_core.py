@@ -263,6 +263,7 @@ def _core_config(**overrides):
         "tactile_normalization": "symmetric",
         "tactile_token_grid": None,
         "freeze_tactile_encoder": None,
+        "cache_tactile_features": False,
         "tactile_encoder_name": None,
         "tactile_encoder_path": None,
         "tactile_encoder_model_args": None,

@@ -67,6 +67,11 @@ class CAATConfig:
     tactile_encoder_model_args: dict | None = None
     # Freeze the tactile encoder. None: frozen for "timm" (as in the paper), trainable for "patch".
     freeze_tactile_encoder: bool | None = None
+    # Training with a frozen tactile encoder: compute each dataset frame's encoder features, DTM mask and (with
+    # a frozen detector) contact logits once per run and reuse them on later visits. Exact: frames are
+    # fingerprinted and one that changed (tactile image augmentation) is refused. CPU memory: about
+    # frames x sensors x tokens x (encoder width + 2) x 4 bytes, logged as it grows.
+    cache_tactile_features: bool = False
     # Patch size of the patch encoder (token grid = image size / patch size).
     tactile_patch_size: int = 8
     # Feature width of the patch encoder.
@@ -164,6 +169,13 @@ class CAATConfig:
         if self.tactile_encoder == "timm" and not (self.tactile_encoder_name or self.tactile_encoder_path):
             raise ValueError(
                 "`tactile_encoder='timm'` needs `tactile_encoder_name` and/or `tactile_encoder_path`."
+            )
+        if self.cache_tactile_features and not tactile_encoder_frozen(self):
+            raise ValueError(
+                "`cache_tactile_features=true` needs a frozen tactile encoder (`freeze_tactile_encoder=true`, the "
+                f"default for tactile_encoder='timm'; got tactile_encoder={self.tactile_encoder!r}, "
+                f"freeze_tactile_encoder={self.freeze_tactile_encoder}): a trained encoder's features change "
+                "every step."
             )
         if self.reference_mode == "key" and not self.reference_keys:
             raise ValueError(

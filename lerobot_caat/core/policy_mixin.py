@@ -45,6 +45,9 @@ class TactileInputs:
     labels: Tensor | None
     # True when the reference is the episode capture of inference (first frame after reset()).
     from_episode: bool = False
+    # (B,) dataset index of each sample's current frame (LeRobot's batch key "index"; None at inference):
+    # the key of `cache_tactile_features`.
+    frame_index: Tensor | None = None
 
 
 @dataclass
@@ -168,7 +171,7 @@ class CAATPolicyMixin:
         else:
             reference, from_episode = self._episode_reference.get(tactile), True
         labels = batch.get(config.contact_label_key)
-        return TactileInputs(tactile, reference, labels, from_episode)
+        return TactileInputs(tactile, reference, labels, from_episode, batch.get("index"))
 
     def _check_first_frames_are_untransformed(
         self, first: Tensor, tactile: Tensor, reference: Tensor

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from lerobot_caat.core.checkpoint_loading import weights_come_from_checkpoint
 from lerobot_caat.core.contact_detector import ContactDetector, load_contact_detector
+from lerobot_caat.core.feature_cache import CachedFrames, FrameFeatureCache, frame_fingerprints, frame_keys
 from lerobot_caat.core.fusion import ContactScaling, ModalityGate
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.core.reference import ReferenceFeatureCache
@@ -83,6 +84,8 @@ class CAATModule(nn.Module):
         self.scaling = ContactScaling(config.scaling, config.gamma_no_contact, config.gamma_contact)
         self.gate = ModalityGate() if config.fusion == "gate" else None
         self.reference_cache = ReferenceFeatureCache()
+        # Training with cache_tactile_features: the frozen path's outputs per dataset frame.
+        self.feature_cache = FrameFeatureCache()
 
     def _load_contact_detector(self) -> None:
         config = self.config
@@ -161,22 +164,19 @@ class CAATModule(nn.Module):
             return tactile_sequence(tokens.tokens + tokens.pos, None, tokens.ignored_keys, pack)
         return tactile_sequence(tokens.tokens, tokens.pos.unsqueeze(0), tokens.ignored_keys, pack)
 
-    def tokenize(
-        self,
-        tactile: Tensor,
-        reference: Tensor,
-        reference_features: Tensor | None = None,
-        contact_labels: Tensor | None = None,
-    ) -> TactileTokens:
-        """Tactile frames and their no-contact references -> masked tokens and contact state.
+    def cache_keys(self, frame_index: Tensor | None, steps: int = 1) -> list[int] | None:
+        """``frame_keys`` for :meth:`tokenize` while ``cache_tactile_features`` is in use (training), else None.
 
-        Args:
-            tactile, reference: (B, S, C, H, W) processed frames (see ``prepare_tactile``).
-            reference_features: ``encode(reference)`` when the caller already has it (else
-                :meth:`encode_reference`).
-            contact_labels: ground-truth labels, used for z only when ``use_ground_truth_contact`` is set
-                and the module is training.
-        """
+        ``frame_index``: (B,) dataset index of each sample's current frame; ``steps``: observation steps per
+        sample (the tactile history is flattened sample-major)."""
+        if not (self.config.cache_tactile_features and self.training) or frame_index is None:
+            return None
+        return frame_keys(frame_index, steps)
+
+    def _frozen_path(
+        self, tactile: Tensor, reference: Tensor, reference_features: Tensor | None, with_detector: bool
+    ) -> CachedFrames:
+        """Encoder features, mask and similarity (and, ``with_detector``, contact logits) of a batch."""
         feats = self.encode(tactile)
         if reference_features is None:
             reference_features = self.encode_reference(reference)
@@ -188,10 +188,65 @@ class CAATModule(nn.Module):
                     feats, reference_features.expand_as(feats), dim=-1
                 )
                 keep = torch.ones_like(similarity, dtype=torch.bool)
+            logits = self.contact_detector(tactile, reference) if with_detector else None
+        return CachedFrames(features=feats, keep=keep, similarity=similarity, contact_logits=logits)
+
+    def _cached_frozen_path(
+        self, tactile: Tensor, reference: Tensor, reference_features: Tensor | None, keys: list[int] | None
+    ) -> CachedFrames:
+        """:meth:`_frozen_path` through :attr:`feature_cache`: only frames never seen are computed."""
+        if keys is None or len(keys) != tactile.shape[0]:
+            raise ValueError(
+                "cache_tactile_features needs the dataset frame index of every training sample (the batch key "
+                f"'index', which LeRobot datasets provide); got {None if keys is None else len(keys)} keys for "
+                f"{tactile.shape[0]} samples."
+            )
+        detector_frozen = self.config.freeze_contact_detector
+        version = (
+            self.encoder.weights_version(),
+            tuple(p._version for p in self.contact_detector.parameters()) if detector_frozen else None,
+        )
+        prints = torch.cat([frame_fingerprints(tactile), frame_fingerprints(reference)], dim=1)
+        missing = self.feature_cache.missing(keys, version)
+        if missing:
+            rows = torch.tensor(missing, device=tactile.device)
+            ref_rows = None if reference_features is None else reference_features[rows]
+            computed = self._frozen_path(
+                tactile[rows], reference[rows], ref_rows, with_detector=detector_frozen
+            )
+            self.feature_cache.store([keys[i] for i in missing], prints[missing], computed)
+        return self.feature_cache.gather(keys, prints, tactile.device)
+
+    def tokenize(
+        self,
+        tactile: Tensor,
+        reference: Tensor,
+        reference_features: Tensor | None = None,
+        contact_labels: Tensor | None = None,
+        frame_keys: list[int] | None = None,
+    ) -> TactileTokens:
+        """Tactile frames and their no-contact references -> masked tokens and contact state.
+
+        Args:
+            tactile, reference: (B, S, C, H, W) processed frames (see ``prepare_tactile``).
+            reference_features: ``encode(reference)`` when the caller already has it (else
+                :meth:`encode_reference`).
+            contact_labels: ground-truth labels, used for z only when ``use_ground_truth_contact`` is set
+                and the module is training.
+            frame_keys: B integer keys naming each dataset frame (:func:`~.feature_cache.frame_keys`), for
+                ``cache_tactile_features`` in training; None elsewhere.
+        """
+        if self.config.cache_tactile_features and self.training:
+            frozen = self._cached_frozen_path(tactile, reference, reference_features, frame_keys)
+        else:
+            frozen = self._frozen_path(tactile, reference, reference_features, with_detector=False)
+        feats, keep, similarity = frozen.features, frozen.keep, frozen.similarity
         keep = keep.flatten(1)
         drop_masked = self.config.tactile_masking and self.config.masked_tactile_tokens == "drop"
         tokens = self.proj(feats.flatten(1, 2)) * keep.unsqueeze(-1).to(feats.dtype)
-        contact_logits = self.contact_detector(tactile, reference)
+        contact_logits = frozen.contact_logits
+        if contact_logits is None:
+            contact_logits = self.contact_detector(tactile, reference)
         contact = (torch.sigmoid(contact_logits) > self.config.contact_threshold).any(dim=1)
         if self.training and self.config.use_ground_truth_contact and contact_labels is not None:
             contact = contact_labels.reshape(contact_labels.shape[0], -1).amax(dim=1) > 0.5

@@ -153,7 +153,12 @@ class CAATACT(ACT):
         mu, log_sigma_x2, latent_sample = self._latent(batch)
         proprio, proprio_pos = self._proprio_group(batch, latent_sample)
         cams, cam_pos = self._camera_group(batch, proprio)
-        tokens = self.caat.tokenize(inputs.tactile, inputs.reference, contact_labels=inputs.labels)
+        tokens = self.caat.tokenize(
+            inputs.tactile,
+            inputs.reference,
+            contact_labels=inputs.labels,
+            frame_keys=self.caat.cache_keys(inputs.frame_index),
+        )
         self.caat_handoff.tokens = tokens
         tactile, tactile_pos, ignored = self.caat.sequence_tokens(tokens)  # (B, K, D), (B|1, K, D), (B, K)
         tactile, tactile_pos = tactile.transpose(0, 1), tactile_pos.transpose(0, 1)

@@ -483,7 +483,11 @@ class CAATDiffusionModel(DiffusionModel):
             once = self.caat.encode_reference(reference[:, 0])  # (B, S, N, E)
             reference_features = once.unsqueeze(1).expand(-1, n_obs, *once.shape[1:]).flatten(0, 1)
         tokens = self.caat.tokenize(
-            tactile.flatten(0, 1), reference.flatten(0, 1), reference_features, labels
+            tactile.flatten(0, 1),
+            reference.flatten(0, 1),
+            reference_features,
+            labels,
+            frame_keys=self.caat.cache_keys(inputs.frame_index, n_obs),
         )
         self.caat_handoff.tokens = tokens
         return tokens

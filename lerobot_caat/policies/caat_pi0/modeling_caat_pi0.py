@@ -333,7 +333,12 @@ class CAATPI0Pytorch(PI0Pytorch):
                 f"caat_pi0 takes one tactile frame per sensor, (B, S, C, H, W); got {tuple(inputs.tactile.shape)} "
                 "(pi0 has no observation history: n_obs_steps must be 1)."
             )
-        tokens = self.caat.tokenize(inputs.tactile, inputs.reference, contact_labels=inputs.labels)
+        tokens = self.caat.tokenize(
+            inputs.tactile,
+            inputs.reference,
+            contact_labels=inputs.labels,
+            frame_keys=self.caat.cache_keys(inputs.frame_index),
+        )
         self.caat_handoff.tokens = tokens
         positions = torch.cumsum(pad_masks, dim=1) - 1
         offsets = pad_masks.sum(dim=1)
