@@ -24,7 +24,6 @@ timed batch first, so the train steps measure a later epoch (every frame cached)
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import platform
@@ -34,32 +33,15 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import torch
-from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-from lerobot.policies.factory import make_policy, make_pre_post_processors
+from policy_setup import argument_parser, build, policy_fields
 from timing import run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
 from lerobot_caat.core.tactile_tokenizer import CAATModule
 
 FUSIONS = ("concat", "gate", "caat")
-
-
-def parse_value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def build(policy_json: dict, overrides: dict, meta: LeRobotDatasetMetadata, device: str):
-    fields = {**policy_json, **overrides, "device": device}
-    policy_type = fields.pop("type")
-    cfg = PreTrainedConfig.get_choice_class(policy_type)(**fields)
-    policy = make_policy(cfg, ds_meta=meta)
-    pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    return cfg, policy, pre
 
 
 def draw_batches(ds: LeRobotDataset, batch_size: int, count: int, seed: int) -> list[dict]:
@@ -94,29 +76,21 @@ def episode_frames(ds_plain: LeRobotDataset, episode: int, count: int) -> list[d
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset-root", required=True)
-    ap.add_argument("--config", default="configs/caat_act_cpu.json")
-    ap.add_argument("--batch", type=int, default=16)
+    ap = argument_parser(__doc__)
     ap.add_argument("--rounds", type=int, default=15)
-    ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--episode", type=int, default=0, help="episode replayed for the batch-1 chunk timing")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--fusions", nargs="*", default=list(FUSIONS), choices=FUSIONS)
-    ap.add_argument("--set", nargs="*", default=[], help="policy field overrides, e.g. dim_model=256")
     ap.add_argument("--json", default=None, help="also write the medians to this file")
     args = ap.parse_args()
 
-    policy_json = json.loads(Path(args.config).read_text())["policy"]
-    for item in args.set:
-        key, value = item.split("=", 1)
-        policy_json[key] = parse_value(value)
+    policy_json = policy_fields(args.config, args.set)
     meta = LeRobotDatasetMetadata("local/bench", root=args.dataset_root)
 
     torch.manual_seed(0)
-    cam_cfg, cam_policy, cam_pre = build(policy_json, {"use_tactile": False}, meta, args.device)
+    cam_cfg, cam_policy, cam_pre = build({**policy_json, "use_tactile": False}, meta, args.device)
     torch.manual_seed(0)
-    tac_cfg, tac_policy, tac_pre = build(policy_json, {"fusion": "gate"}, meta, args.device)
+    tac_cfg, tac_policy, tac_pre = build({**policy_json, "fusion": "gate"}, meta, args.device)
     ds = LeRobotDataset(
         "local/bench", root=args.dataset_root, delta_timestamps=resolve_delta_timestamps(tac_cfg, meta)
     )

@@ -11,18 +11,14 @@ the forward pass split by module (forward hooks: camera ResNet, VAE encoder, CAA
 
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import torch
-from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-from lerobot.policies.factory import make_policy, make_pre_post_processors
+from policy_setup import argument_parser, build, policy_fields
 
 import lerobot_caat  # noqa: F401
 
@@ -34,35 +30,17 @@ MODULES = {
 }
 
 
-def parse_value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset-root", required=True)
-    ap.add_argument("--config", default="configs/caat_act_cpu.json")
-    ap.add_argument("--batch", type=int, default=16)
+    ap = argument_parser(__doc__)
     ap.add_argument("--steps", type=int, default=30)
-    ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--set", nargs="*", default=[], help="policy field overrides, e.g. use_tactile=false")
     args = ap.parse_args()
 
-    policy_json = json.loads(Path(args.config).read_text())["policy"]
-    policy_type = policy_json.pop("type")
-    for item in args.set:
-        key, value = item.split("=", 1)
-        policy_json[key] = parse_value(value)
-    cfg = PreTrainedConfig.get_choice_class(policy_type)(**policy_json)
     meta = LeRobotDatasetMetadata("local/profile", root=args.dataset_root)
-    delta = resolve_delta_timestamps(cfg, meta)
-    ds = LeRobotDataset("local/profile", root=args.dataset_root, delta_timestamps=delta)
-    policy = make_policy(cfg, ds_meta=ds.meta)
-    pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    cfg, policy, pre = build(policy_fields(args.config, args.set), meta)
+    ds = LeRobotDataset(
+        "local/profile", root=args.dataset_root, delta_timestamps=resolve_delta_timestamps(cfg, meta)
+    )
     optim = torch.optim.AdamW(policy.parameters(), lr=1e-4)
     loader = torch.utils.data.DataLoader(
         ds, batch_size=args.batch, shuffle=True, num_workers=args.workers, drop_last=True
