@@ -8,6 +8,7 @@ LeRobot's ``set_dataset_feature_metadata`` hook and from ``validate_features``),
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -38,17 +39,24 @@ def tactile_encoder_frozen(config) -> bool:
 class CAATConfig:
     """Contact-Aware Attention scaling and Tactile masking (CAAT) settings.
 
-    Tactile sensors are image streams (``observation.images.<name>``). They are split from the cameras
-    and kept in ``tactile_features``; ``input_features`` keeps only what the stock backbone consumes.
+    Tactile sensors are image streams (``observation.images.<name>``) or float taxel arrays (STATE features of
+    shape (C, H, W) or (H, W) named in ``tactile_keys``). They are split from the other inputs and kept in
+    ``tactile_features``; ``input_features`` keeps only what the stock backbone consumes.
     """
 
     # --- Tactile inputs ---
     # Use tactile sensing. False gives exactly the stock backbone on the cameras (tactile keys are dropped).
     use_tactile: bool = True
-    # Visual keys that are tactile sensors. None: every visual key whose name contains "tactile". [] : none.
+    # Keys that are tactile sensors: images, or float taxel arrays (C, H, W) / (H, W). None: every visual key
+    # whose name contains "tactile" (images only). [] : none.
     tactile_keys: list[str] | None = None
     # Tactile features split out of `input_features` (filled from the dataset/env; saved with the checkpoint).
     tactile_features: dict[str, PolicyFeature] = field(default_factory=dict)
+    # Taxel keys recorded as (H, W) (filled by the split; saved with the checkpoint): their frames get C = 1.
+    tactile_keys_2d: list[str] = field(default_factory=list)
+    # Taxel sensors only (required there): (lo, hi) of the raw values, mapped lo -> 0, hi -> 1 (then
+    # `tactile_normalization`: lo -> -1, hi -> +1). Fixed, never dataset std; values outside are not clipped.
+    tactile_value_range: tuple[float, float] | None = None
     # (height, width) every tactile frame (and its reference) is resized to before encoding. Paper: 256x256.
     tactile_image_size: tuple[int, int] = (64, 64)
     # Tactile pixel normalisation: "symmetric" maps [0, 1] to [-1, 1]; "none" keeps [0, 1]. Never dataset std.
@@ -177,6 +185,12 @@ class CAATConfig:
                 f"freeze_tactile_encoder={self.freeze_tactile_encoder}): a trained encoder's features change "
                 "every step."
             )
+        if self.tactile_value_range is not None:
+            lo_hi = tuple(self.tactile_value_range)
+            if len(lo_hi) != 2 or not all(math.isfinite(v) for v in lo_hi) or not lo_hi[0] < lo_hi[1]:
+                raise ValueError(
+                    f"`tactile_value_range` must be two finite numbers (lo, hi) with lo < hi, got {lo_hi}."
+                )
         if self.reference_mode == "key" and not self.reference_keys:
             raise ValueError(
                 "`reference_mode='key'` needs `reference_keys` (one recorded key per tactile key)."
@@ -213,19 +227,20 @@ class CAATConfig:
             features.pop(key, None)
         visual = [k for k, ft in features.items() if ft.type is FeatureType.VISUAL]
         if self.tactile_keys is None:
-            tactile = [k for k in visual if "tactile" in k]
+            tactile = [k for k in visual if "tactile" in k]  # auto-detection: images only
         else:
             missing = [k for k in self.tactile_keys if k not in features and k not in self.tactile_features]
             if missing:
+                taxels = [
+                    k for k, ft in features.items() if ft.type is FeatureType.STATE and len(ft.shape) > 1
+                ]
                 raise KeyError(
-                    f"`tactile_keys` names {missing}, which are not visual features of the dataset/env. "
-                    f"Visual features: {visual + list(self.tactile_features)}."
+                    f"`tactile_keys` names {missing}, which are not features of the dataset/env. "
+                    f"Visual features: {visual + list(self.tactile_features)}; multi-dim float features: {taxels}."
                 )
             tactile = [k for k in self.tactile_keys if k in features]
         for key in tactile:
-            if features[key].type is not FeatureType.VISUAL:
-                raise ValueError(f"tactile key {key!r} must be an image feature, got {features[key].type}.")
-            self.tactile_features[key] = features.pop(key)
+            self.tactile_features[key] = self._tactile_feature(key, features.pop(key))
         self.input_features = features
         if self.use_tactile and self.tactile_keys is None and not self.tactile_features:
             raise ValueError(
@@ -235,9 +250,58 @@ class CAATConfig:
             )
         self._validate_tactile_features()
 
+    def _tactile_feature(self, key: str, ft: PolicyFeature) -> PolicyFeature:
+        """The tactile feature of ``key``: images as they are; taxel arrays (STATE) as (C, H, W)."""
+        shape = tuple(ft.shape)
+        if ft.type is FeatureType.VISUAL:
+            return ft
+        if ft.type is FeatureType.STATE and len(shape) in (2, 3):
+            if len(shape) == 2:  # (H, W): one channel; the frames get their channel dim in the tactile step
+                if key not in self.tactile_keys_2d:
+                    self.tactile_keys_2d.append(key)
+                shape = (1, *shape)
+            return PolicyFeature(type=FeatureType.STATE, shape=shape)
+        raise ValueError(
+            f"tactile key {key!r} is a {ft.type.value} feature of shape {shape}: a tactile sensor must be an "
+            "image (C, H, W) or a float taxel array of shape (C, H, W) or (H, W). 1-D tactile signals "
+            "(wrenches, marker sets) are not supported yet (a later step); leave them out of `tactile_keys`."
+        )
+
+    @property
+    def tactile_taxels(self) -> bool:
+        """True when the tactile sensors are float taxel arrays (not images)."""
+        return any(ft.type is not FeatureType.VISUAL for ft in self.tactile_features.values())
+
     def _validate_tactile_features(self) -> None:
         if not self.has_tactile:
             return
+        kinds = {
+            k: "image" if ft.type is FeatureType.VISUAL else "taxel array"
+            for k, ft in self.tactile_features.items()
+        }
+        if len(set(kinds.values())) > 1:
+            raise ValueError(
+                f"tactile sensors mix images and float taxel arrays ({kinds}): they share one encoder and one "
+                "normalisation. Train on one form (put the others out of `tactile_keys`)."
+            )
+        if self.tactile_taxels and self.tactile_value_range is None:
+            raise ValueError(
+                f"tactile sensors {list(self.tactile_features)} are float taxel arrays: set "
+                "`tactile_value_range=[lo, hi]` (the raw range mapped to [-1, 1]; e.g. "
+                "`--policy.tactile_value_range=[0,1.5]` for depth in mm)."
+            )
+        if not self.tactile_taxels and self.tactile_value_range is not None:
+            raise ValueError(
+                f"`tactile_value_range` {tuple(self.tactile_value_range)} applies to float taxel sensors, but "
+                f"the tactile sensors {list(self.tactile_features)} are images (always [0, 1]): unset it."
+            )
+        if self.tactile_taxels and self.reference_mode == "image":
+            bad = [p for p in self.reference_images or [] if not str(p).endswith(".npy")]
+            if bad:
+                raise ValueError(
+                    f"`reference_images` {bad}: taxel sensors need .npy references (float arrays of the "
+                    "sensor's shape, e.g. the collector's meta/tactile_reference/<name>.npy), not images."
+                )
         shapes = {k: tuple(ft.shape) for k, ft in self.tactile_features.items()}
         bad = {k: s for k, s in shapes.items() if len(s) != 3}
         if bad:

@@ -85,6 +85,11 @@ def _touch_section(config) -> list[str]:
     h, w = config.tactile_image_size
     lines += ["", f"Every tactile frame and its reference are resized to {h}x{w} and mapped to [-1, 1]"]
     lines[-1] += f" (`tactile_normalization={config.tactile_normalization}`; never dataset statistics)."
+    if config.tactile_taxels:
+        lo, hi = config.tactile_value_range
+        lines[-1] += (
+            f" The sensors are float taxel arrays: raw values {lo} -> {hi} span that range (not clipped)."
+        )
     reference = {
         "first_frame": "the first tactile frame of each episode (captured after `policy.reset()`; the "
         "gripper must not touch anything then)",

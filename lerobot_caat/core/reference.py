@@ -26,10 +26,20 @@ logger = logging.getLogger(__name__)
 
 
 def load_reference_image(path: str | Path) -> Tensor:
-    """An image file as a (C, H, W) uint8 tensor (RGB, or 1 channel for grayscale files)."""
+    """An image file as a (C, H, W) uint8 tensor (RGB, or 1 channel for grayscale files), or a ``.npy`` taxel
+    array (C, H, W) / (H, W) as a (C, H, W) float32 tensor (a 2-D array is one channel)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"reference image {str(path)!r} does not exist.")
+    if path.suffix == ".npy":
+        array = np.load(path)
+        if array.ndim not in (2, 3) or not np.issubdtype(array.dtype, np.number):
+            raise ValueError(
+                f"reference array {str(path)!r} has shape {array.shape} and dtype {array.dtype}, expected a "
+                "numeric (C, H, W) or (H, W) taxel array."
+            )
+        array = array[None] if array.ndim == 2 else array
+        return torch.from_numpy(array.astype(np.float32))
     with Image.open(path) as img:
         array = np.asarray(img.convert("L") if img.mode in ("L", "I", "I;16", "F") else img.convert("RGB"))
     if array.ndim == 2:
@@ -38,16 +48,27 @@ def load_reference_image(path: str | Path) -> Tensor:
 
 
 class EpisodeReferenceCache:
-    """First frame of each training episode, per tactile key, loaded lazily and kept as uint8.
+    """First frame of each training episode, per tactile key, loaded lazily and kept as uint8 (images) or
+    float32 (taxel arrays, ``taxels``).
 
     Dataset images decode to ``uint8 / 255`` exactly, so storing uint8 loses nothing and keeps a
-    150-episode, two-sensor, 256x256 cache under 60 MB.
+    150-episode, two-sensor, 256x256 cache under 60 MB. Taxel arrays are raw floats: quantising them would
+    make the reference differ from the frame it was read from. ``keys_2d``: taxel keys recorded as (H, W).
     """
 
-    def __init__(self, dataset_meta, tactile_keys: list[str], prepare: Callable[[Tensor], Tensor]):
+    def __init__(
+        self,
+        dataset_meta,
+        tactile_keys: list[str],
+        prepare: Callable[[Tensor], Tensor],
+        taxels: bool = False,
+        keys_2d: list[str] | None = None,
+    ):
         self.meta = dataset_meta
         self.tactile_keys = list(tactile_keys)
         self.prepare = prepare
+        self.taxels = taxels
+        self.keys_2d = set(keys_2d or [])
         self._frames: dict[int, Tensor] = {}
         self._dataset = None
         self._starts: Tensor | None = None
@@ -67,7 +88,11 @@ class EpisodeReferenceCache:
         for key in self.tactile_keys:
             if key not in item:
                 raise KeyError(f"tactile key {key!r} missing from the dataset; it has {sorted(item)}.")
-            frames.append((item[key] * 255.0).round().clamp(0, 255).to(torch.uint8))
+            if self.taxels:
+                frame = item[key].to(torch.float32)
+                frames.append(frame.unsqueeze(-3) if key in self.keys_2d else frame)
+            else:
+                frames.append((item[key] * 255.0).round().clamp(0, 255).to(torch.uint8))
         return torch.stack(frames)
 
     def first_index(self, episode_index: Tensor) -> Tensor:

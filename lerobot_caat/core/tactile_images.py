@@ -36,14 +36,25 @@ def check_tactile_frame(
         raise ValueError(f"tactile key {key!r} contains {bad} NaN/inf values.")
 
 
-def prepare_tactile(frame: Tensor, image_size: tuple[int, int], normalization: str) -> Tensor:
-    """Resize a (..., C, H, W) tactile frame in [0, 1] to ``image_size`` and normalise it.
+def prepare_tactile(
+    frame: Tensor,
+    image_size: tuple[int, int],
+    normalization: str,
+    value_range: tuple[float, float] | None = None,
+) -> Tensor:
+    """Resize a (..., C, H, W) tactile frame to ``image_size`` and normalise it.
 
-    uint8 frames are scaled to [0, 1] first. "symmetric" maps [0, 1] to [-1, 1]: a fixed affine map, so an
-    untouched sensor (per-pixel std 0 over the dataset) never causes a division by zero, and ImageNet
-    statistics (meaningless for gel images) are never applied.
+    Images (``value_range`` None): values in [0, 1]; uint8 frames are scaled to [0, 1] first. Taxel arrays
+    (``value_range`` = (lo, hi)): raw float values, mapped lo -> 0, hi -> 1 (not clipped), with no /255.
+    Then "symmetric" maps [0, 1] to [-1, 1]. Both are fixed affine maps, so an untouched sensor (per-pixel
+    std 0 over the dataset) never causes a division by zero, and ImageNet statistics (meaningless for gel
+    images or taxels) are never applied. Resizing is bilinear with antialiasing, a linear map too, so a
+    4x4 taxel grid becomes an image-sized frame for the encoder and detector.
     """
-    if frame.dtype == torch.uint8:
+    if value_range is not None:
+        lo, hi = value_range
+        frame = (frame.float() - lo) / (hi - lo)
+    elif frame.dtype == torch.uint8:
         frame = frame.float() / 255.0
     elif not frame.is_floating_point():
         frame = frame.float()
@@ -60,10 +71,29 @@ def prepare_tactile(frame: Tensor, image_size: tuple[int, int], normalization: s
     return frame
 
 
+def tactile_value_range(config) -> tuple[float, float] | None:
+    """The (lo, hi) range map of a CAAT config's taxel sensors; None for image sensors."""
+    if not config.tactile_taxels:
+        return None
+    return tuple(float(v) for v in config.tactile_value_range)
+
+
 def tactile_transform(config) -> Callable[[Tensor], Tensor]:
-    """:func:`prepare_tactile` bound to a CAAT config's size and normalisation."""
+    """:func:`prepare_tactile` bound to a CAAT config's size, normalisation and taxel value range."""
     return partial(
         prepare_tactile,
         image_size=tuple(config.tactile_image_size),
         normalization=config.tactile_normalization,
+        value_range=tactile_value_range(config),
     )
+
+
+def batch_taxel_frame(frame: Tensor, two_d: bool) -> Tensor:
+    """A raw taxel frame as (B, ..., C, H, W).
+
+    An unbatched frame ((C, H, W), or (H, W) for a sensor recorded as (H, W): ``two_d``) gets a batch dim of
+    1, as LeRobot's ``to_batch_processor`` gives ``observation.images.*`` only; a ``two_d`` one a channel dim.
+    """
+    if frame.ndim == (2 if two_d else 3):
+        frame = frame.unsqueeze(0)
+    return frame.unsqueeze(-3) if two_d else frame

@@ -25,7 +25,12 @@ from torch import Tensor
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.input_checks import InputSpec, camera_rules, check_inputs, input_specs
 from lerobot_caat.core.reference import load_reference_image
-from lerobot_caat.core.tactile_images import check_tactile_frame, prepare_tactile
+from lerobot_caat.core.tactile_images import (
+    batch_taxel_frame,
+    check_tactile_frame,
+    prepare_tactile,
+    tactile_value_range,
+)
 
 TACTILE_PROCESSOR_NAME = "caat_tactile_processor"
 
@@ -36,6 +41,8 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
     """Checks and prepares tactile observations for a CAAT policy.
 
     - every tactile key must be present, (..., C, H, W) with ``channels`` channels, uint8 or float, and finite;
+      taxel arrays (``value_range`` set) may come unbatched (a batch dim is added) and, for ``keys_2d``, as
+      (..., H, W) (a channel dim of 1 is added);
     - the policy's other inputs (``input_features``: cameras, state) must be present tensors of a float dtype
       with the expected trailing dims and one batch size (checked before LeRobot's normaliser, which would
       broadcast a wrong state length or channel count or fail anonymously, and which adopts an input's
@@ -54,6 +61,10 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
     image_size: tuple[int, int] = (64, 64)
     # "symmetric" ([0,1] -> [-1,1]) or "none".
     normalization: str = "symmetric"
+    # Taxel sensors: (lo, hi) raw range mapped to [0, 1] before `normalization`. None: image sensors.
+    value_range: tuple[float, float] | None = None
+    # Taxel keys recorded as (H, W): their frames (and reference-key frames) get a channel dim of 1.
+    keys_2d: list[str] = field(default_factory=list)
     # "first_frame", "key" or "image".
     reference_mode: str = "first_frame"
     # reference_mode="key": recorded reference key per tactile key.
@@ -69,6 +80,9 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
 
     def __post_init__(self):
         self.image_size = tuple(self.image_size)
+        if self.value_range is not None:
+            self.value_range = tuple(float(v) for v in self.value_range)
+        self.keys_2d = list(self.keys_2d or [])
         if self.reference_mode == "image" and self.reference_images:
             try:
                 self._reference_frames = torch.stack([load_reference_image(p) for p in self.reference_images])
@@ -76,9 +90,31 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
                 self._reference_frames = None  # restored by load_state_dict when loading a checkpoint
             except RuntimeError as e:
                 raise ValueError(f"reference images {self.reference_images} must share one shape: {e}") from e
+            self._check_reference_frames()
+
+    def _check_reference_frames(self) -> None:
+        # A .png (uint8) reference would go through the taxel range map as raw 0..255 values.
+        frames = self._reference_frames
+        if self.value_range is not None and frames is not None and not frames.is_floating_point():
+            raise ValueError(
+                f"reference images {self.reference_images} are images, but the tactile sensors are float "
+                "taxel arrays: use .npy references (float arrays of each sensor's shape)."
+            )
 
     def _prepare(self, frame: Tensor) -> Tensor:
-        return prepare_tactile(frame, self.image_size, self.normalization)
+        return prepare_tactile(frame, self.image_size, self.normalization, self.value_range)
+
+    def _taxel_frames(self, observation: dict[str, Any]) -> dict[str, Any]:
+        """Raw taxel frames (and reference-key frames) as (B, ..., C, H, W) (see :func:`batch_taxel_frame`)."""
+        if self.value_range is None:
+            return observation
+        keys = list(self.tactile_keys)
+        refs = self.reference_keys if self.reference_mode == "key" and self.reference_keys else []
+        for key, ref in zip(keys, refs or [None] * len(keys), strict=True):
+            for k in (key, ref):
+                if k is not None and isinstance(observation.get(k), Tensor):
+                    observation[k] = batch_taxel_frame(observation[k], key in self.keys_2d)
+        return observation
 
     def _input_specs(self) -> list[InputSpec]:
         features = {
@@ -105,6 +141,7 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
                     f"tactile key {key!r} is missing from the observation (expected {len(self.tactile_keys)} "
                     f"tactile sensors {self.tactile_keys}); observation has {present}."
                 )
+        observation = self._taxel_frames(observation)
         specs = self._input_specs()
         # Structure only (no value reads for cameras/state: this step also runs on every training batch;
         # the policy checks values at inference). Any number of leading dims (training batches carry history).
@@ -147,6 +184,8 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
             "channels": self.channels,
             "image_size": list(self.image_size),
             "normalization": self.normalization,
+            "value_range": list(self.value_range) if self.value_range is not None else None,
+            "keys_2d": list(self.keys_2d),
             "reference_mode": self.reference_mode,
             "reference_keys": self.reference_keys,
             "reference_images": self.reference_images,
@@ -161,6 +200,7 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         if "reference_frames" in state:
             self._reference_frames = state["reference_frames"]
+            self._check_reference_frames()
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
@@ -168,7 +208,7 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
         obs = features.get(PipelineFeatureType.OBSERVATION, {})
         for key in self.tactile_keys:
             if key in obs:
-                obs[key] = PolicyFeature(type=obs[key].type, shape=(obs[key].shape[0], *self.image_size))
+                obs[key] = PolicyFeature(type=obs[key].type, shape=(self.channels, *self.image_size))
         return features
 
 
@@ -180,6 +220,8 @@ def make_tactile_processor_step(config) -> CAATTactileProcessorStep:
         channels=config.tactile_channels,
         image_size=tuple(config.tactile_image_size),
         normalization=config.tactile_normalization,
+        value_range=tactile_value_range(config),
+        keys_2d=[k for k in config.tactile_keys_2d if k in config.tactile_sensor_keys],
         reference_mode=config.reference_mode,
         reference_keys=list(config.reference_keys) if config.reference_keys else None,
         reference_images=list(config.reference_images) if config.reference_images else None,
