@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -74,9 +75,19 @@ def write_tactile_dataset(
     frames: int = 10,
     seed: int = 0,
     contact_at_start: bool = False,
+    tactile_keys: list[str] | None = None,
+    tactile_feature: dict | None = None,
+    tactile_frame: Callable[[np.random.Generator, bool], np.ndarray] | None = None,
+    task: str = "lift the bottle",
 ) -> Path:
-    """Write a real LeRobotDataset v3 (images, not videos): contact starts halfway through each episode."""
+    """Write a real LeRobotDataset v3 (images, not videos): contact starts halfway through each episode.
+
+    ``tactile_keys`` / ``tactile_feature`` / ``tactile_frame``: other tactile sensors than the two RGB images
+    (e.g. float taxel arrays): their keys, their dataset feature and a frame ``(rng, contact) -> array``."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    tactile_keys = tactile_keys or TACTILE_KEYS
+    tactile_frame = tactile_frame or synthetic_tactile_frame
 
     features = {
         CAMERA_KEY: {
@@ -85,12 +96,13 @@ def write_tactile_dataset(
             "names": ["height", "width", "channels"],
         },
         **{
-            k: {
+            k: tactile_feature
+            or {
                 "dtype": "image",
                 "shape": (TACTILE_SIZE, TACTILE_SIZE, 3),
                 "names": ["height", "width", "channels"],
             }
-            for k in TACTILE_KEYS
+            for k in tactile_keys
         },
         "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
         "observation.contact": {"dtype": "float32", "shape": (2,), "names": ["left", "right"]},
@@ -104,12 +116,12 @@ def write_tactile_dataset(
             ds.add_frame(
                 {
                     CAMERA_KEY: rng.integers(0, 255, (CAM_SIZE, CAM_SIZE, 3), dtype=np.uint8),
-                    TACTILE_KEYS[0]: synthetic_tactile_frame(rng, contact),
-                    TACTILE_KEYS[1]: synthetic_tactile_frame(rng, contact and t % 2 == 0),
+                    tactile_keys[0]: tactile_frame(rng, contact),
+                    tactile_keys[1]: tactile_frame(rng, contact and t % 2 == 0),
                     "observation.state": rng.normal(size=STATE_DIM).astype(np.float32),
                     "observation.contact": np.array([contact, contact and t % 2 == 0], dtype=np.float32),
                     "action": rng.normal(size=ACTION_DIM).astype(np.float32),
-                    "task": "lift the bottle",
+                    "task": task,
                 }
             )
         ds.save_episode()

@@ -16,6 +16,7 @@ from caat_test_utils import (
     TINY_ACT,
     TINY_ACT_ARGS,
     lerobot_train,
+    write_tactile_dataset,
 )
 from lerobot.configs.types import FeatureType, PolicyFeature
 from test_caat_act import OUTPUTS
@@ -49,37 +50,16 @@ def write_taxel_dataset(
     root: Path, shape: tuple[int, ...], repo_id: str = "local/caat_taxels", episodes: int = 2, frames: int = 8
 ) -> tuple[str, Path]:
     """A real LeRobotDataset v3 with a camera, a state, two float32 taxel sensors and contact labels."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    features = {
-        CAMERA_KEY: {
-            "dtype": "image",
-            "shape": (CAM_SIZE, CAM_SIZE, 3),
-            "names": ["height", "width", "channels"],
-        },
-        **{k: {"dtype": "float32", "shape": shape, "names": None} for k in TAXEL_KEYS},
-        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
-        "observation.contact": {"dtype": "float32", "shape": (2,), "names": ["left", "right"]},
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
-    }
-    ds = LeRobotDataset.create(repo_id, fps=10, features=features, root=root, use_videos=False)
-    rng = np.random.default_rng(0)
-    for _ in range(episodes):
-        for t in range(frames):
-            contact = t >= frames // 2
-            ds.add_frame(
-                {
-                    CAMERA_KEY: rng.integers(0, 255, (CAM_SIZE, CAM_SIZE, 3), dtype=np.uint8),
-                    TAXEL_KEYS[0]: taxel_frame(rng, shape, contact),
-                    TAXEL_KEYS[1]: taxel_frame(rng, shape, contact and t % 2 == 0),
-                    "observation.state": rng.normal(size=STATE_DIM).astype(np.float32),
-                    "observation.contact": np.array([contact, contact and t % 2 == 0], dtype=np.float32),
-                    "action": rng.normal(size=ACTION_DIM).astype(np.float32),
-                    "task": "press",
-                }
-            )
-        ds.save_episode()
-    ds.finalize()
+    write_tactile_dataset(
+        root,
+        repo_id,
+        episodes=episodes,
+        frames=frames,
+        tactile_keys=TAXEL_KEYS,
+        tactile_feature={"dtype": "float32", "shape": shape, "names": None},
+        tactile_frame=lambda rng, contact: taxel_frame(rng, shape, contact),
+        task="press",
+    )
     return repo_id, root
 
 
