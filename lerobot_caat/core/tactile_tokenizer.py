@@ -173,7 +173,7 @@ class CAATModule(nn.Module):
             return None
         return frame_keys(frame_index, steps)
 
-    def _frozen_path(
+    def _features_and_mask(
         self, tactile: Tensor, reference: Tensor, reference_features: Tensor | None, with_detector: bool
     ) -> CachedFrames:
         """Encoder features, mask and similarity (and, ``with_detector``, contact logits) of a batch."""
@@ -191,10 +191,10 @@ class CAATModule(nn.Module):
             logits = self.contact_detector(tactile, reference) if with_detector else None
         return CachedFrames(features=feats, keep=keep, similarity=similarity, contact_logits=logits)
 
-    def _cached_frozen_path(
+    def _cached_features_and_mask(
         self, tactile: Tensor, reference: Tensor, reference_features: Tensor | None, keys: list[int] | None
     ) -> CachedFrames:
-        """:meth:`_frozen_path` through :attr:`feature_cache`: only frames never seen are computed."""
+        """:meth:`_features_and_mask` through :attr:`feature_cache`: only frames never seen are computed."""
         if keys is None or len(keys) != tactile.shape[0]:
             raise ValueError(
                 "cache_tactile_features needs the dataset frame index of every training sample (the batch key "
@@ -211,7 +211,7 @@ class CAATModule(nn.Module):
         if missing:
             rows = torch.tensor(missing, device=tactile.device)
             ref_rows = None if reference_features is None else reference_features[rows]
-            computed = self._frozen_path(
+            computed = self._features_and_mask(
                 tactile[rows], reference[rows], ref_rows, with_detector=detector_frozen
             )
             self.feature_cache.store([keys[i] for i in missing], prints[missing], computed)
@@ -237,14 +237,14 @@ class CAATModule(nn.Module):
                 ``cache_tactile_features`` in training; None elsewhere.
         """
         if self.config.cache_tactile_features and self.training:
-            frozen = self._cached_frozen_path(tactile, reference, reference_features, frame_keys)
+            computed = self._cached_features_and_mask(tactile, reference, reference_features, frame_keys)
         else:
-            frozen = self._frozen_path(tactile, reference, reference_features, with_detector=False)
-        feats, keep, similarity = frozen.features, frozen.keep, frozen.similarity
+            computed = self._features_and_mask(tactile, reference, reference_features, with_detector=False)
+        feats, keep, similarity = computed.features, computed.keep, computed.similarity
         keep = keep.flatten(1)
         drop_masked = self.config.tactile_masking and self.config.masked_tactile_tokens == "drop"
         tokens = self.proj(feats.flatten(1, 2)) * keep.unsqueeze(-1).to(feats.dtype)
-        contact_logits = frozen.contact_logits
+        contact_logits = computed.contact_logits
         if contact_logits is None:
             contact_logits = self.contact_detector(tactile, reference)
         contact = (torch.sigmoid(contact_logits) > self.config.contact_threshold).any(dim=1)
