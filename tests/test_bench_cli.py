@@ -66,6 +66,35 @@ def test_shuffled_ablation_replays_another_episodes_touch():
         TactileAblation(_env(), "blurred", 0)
 
 
+@pytest.mark.parametrize("mode", ["frozen", "shuffled"])
+def test_ablations_replace_the_taxel_forms_arrays_and_wrenches(mode):
+    from lerobot_caat.envs.constants import WRENCH_SENSORS
+    from lerobot_caat.envs.tactile_env import CaatTactileEnv
+    from lerobot_caat.scripts.collect import expert_seed, run_expert_episode
+
+    def env():
+        return CaatTactileEnv(task="LiftBottle-v0", tactile_format="taxels", **SMALL_ENV)
+
+    names = (*TACTILE_SENSORS, *WRENCH_SENSORS)
+    donor = run_expert_episode(env(), 7 + 100, expert_seed(7 + 100, 0), 150)["arrays"]
+    plain, ablated = env(), TactileAblation(env(), mode, 100)
+    obs_p, _ = plain.reset(seed=7)
+    obs_a, _ = ablated.reset(seed=7)
+    reference, expert = plain.tactile_reference(), plain.task_spec.make_expert(0)
+    touched = False
+    for t in range(40):
+        for s in names:
+            expected = reference[s] if mode == "frozen" else donor[s][min(t, len(donor[s]) - 1)]
+            np.testing.assert_array_equal(obs_a[f"tactile.{s}"], expected)
+            touched |= bool(np.abs(obs_p[f"tactile.{s}"] - expected).max() > 0.1)
+        np.testing.assert_array_equal(obs_a["pixels"]["front"], obs_p["pixels"]["front"])
+        np.testing.assert_array_equal(obs_a["agent_pos"], obs_p["agent_pos"])
+        action = expert.act(obs_p)
+        obs_p, *_ = plain.step(action)
+        obs_a, *_ = ablated.step(action)
+    assert touched, "the ablated arrays never differed from the real ones: the test would not tell them apart"
+
+
 def _grid(tmp_path: Path) -> Path:
     overrides = {k: v for k, v in {**TINY_ACT, **TINY_CAAT}.items() if k != "push_to_hub"}
     grid = {

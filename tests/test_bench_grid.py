@@ -142,6 +142,23 @@ def test_image_references_are_each_tasks_collected_no_contact_images(tmp_path):
     GridConfig.from_json(_grid(tmp_path, tasks=["InsertTube-v0"], env={"contact_at_start": False}))
 
 
+def test_a_taxel_form_grid_has_its_own_dataset_and_npy_references(tmp_path):
+    from lerobot_caat.bench.run import GridRunner
+
+    keys = ["observation.tactile.tactile_left", "observation.tactile.wrench_right"]
+    overrides = {"reference_mode": "image", "tactile_keys": keys, "tactile_value_range": [0, 1.5]}
+    grid = GridConfig.from_json(_grid(tmp_path, env={"tactile_format": "taxels"}, policy_overrides=overrides))
+    runner = GridRunner(grid)
+    assert runner.dataset_root("LiftBottle-v0").name == "LiftBottle-v0_taxels_10ep_seed0"
+    assert runner.dataset_repo_id("LiftBottle-v0") == "local/liftbottle-v0_taxels_10ep_seed0"
+    rgb = GridRunner(GridConfig.from_json(_grid(tmp_path)))
+    assert rgb.dataset_root("LiftBottle-v0").name == "LiftBottle-v0_10ep_seed0"  # unchanged for the RGB form
+    command = runner.train_command(next(c for c in grid.cells() if c.uses_tactile))
+    folder = runner.dataset_root("LiftBottle-v0") / "meta" / "tactile_reference"
+    refs = [str(folder / "tactile_left.npy"), str(folder / "wrench_right.npy")]
+    assert f"--policy.reference_images={json.dumps(refs, separators=(',', ':'))}" in command
+
+
 def test_cli_flags_are_what_draccus_reads():
     from lerobot_caat.cli_args import cli_flags
 

@@ -269,6 +269,7 @@ def _core_config(**overrides):
         "tactile_encoder_model_args": None,
         "tactile_sensor_keys": ["observation.images.tactile_left", "observation.images.tactile_right"],
         "tactile_channels": 3,
+        "tactile_form": "image",
         "contact_detector_channels": 4,
         "contact_detector_path": None,
         "freeze_contact_detector": False,

@@ -93,3 +93,47 @@ def test_train_two_steps_on_labelled_dataset(labelled, tmp_path):
     out, _, _ = labelled
     ckpt, _ = lerobot_train("caat_act", ("local/caat_labelled", out), tmp_path / "train", *TINY_ACT_ARGS)
     assert (ckpt / "model.safetensors").is_file()
+
+
+@pytest.mark.parametrize(("form", "threshold"), [("vector", 0.5), ("markers", 0.2)])
+def test_float_sensors_are_labelled_in_fractions_of_their_value_range(tmp_path, form, threshold):
+    """Wrenches (one score per sensor: 0 or 1) and marker sets (3 of 9 markers pushed in contact)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from test_tactile_points import KEYS, RANGES, write_point_dataset
+
+    from lerobot_caat.scripts.label_contact import DatasetRef, LabelContactConfig, label_contact
+
+    repo_id, root = write_point_dataset(tmp_path / form, form)
+    cfg = LabelContactConfig(
+        dataset=DatasetRef(repo_id, str(root)),
+        output=DatasetRef(f"{repo_id}_labelled", str(tmp_path / "labelled")),
+        label_key="observation.contact_derived",
+        tactile_keys=KEYS[form],
+        tactile_value_range=RANGES[form],
+        threshold=threshold,
+        evaluate_against="observation.contact",
+    )
+    out, report = label_contact(cfg)
+    assert report["form"] == form
+    assert report["agreement"]["any sensor"]["accuracy"] == 1.0
+    assert all(report["agreement"][k]["accuracy"] == 1.0 for k in KEYS[form])
+    ds = LeRobotDataset(cfg.output.repo_id, root=out)
+    np.testing.assert_array_equal(ds[5]["observation.contact_derived"], ds[5]["observation.contact"])
+    with pytest.raises(ValueError, match=r"float .* pass the policy's `--tactile_value_range"):
+        label_contact(LabelContactConfig(**{**cfg.__dict__, "tactile_value_range": None, "overwrite": True}))
+
+
+def test_float_sensors_without_a_chosen_default_need_a_threshold(tmp_path):
+    from test_tactile_points import KEYS, RANGES, write_point_dataset
+
+    from lerobot_caat.scripts.label_contact import DatasetRef, LabelContactConfig, label_contact
+
+    repo_id, root = write_point_dataset(tmp_path / "markers", "markers")
+    cfg = LabelContactConfig(
+        dataset=DatasetRef(repo_id, str(root)),
+        output=DatasetRef("x", str(tmp_path / "labelled")),
+        tactile_keys=KEYS["markers"],
+        tactile_value_range=RANGES["markers"],
+    )
+    with pytest.raises(ValueError, match=r"no default `--threshold` for float markers"):
+        label_contact(cfg)

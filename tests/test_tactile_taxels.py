@@ -102,7 +102,7 @@ def test_taxel_sensors_leave_input_features_as_chw(shape, chw):
     assert not set(TAXEL_KEYS) & set(cfg.input_features)
     assert list(cfg.tactile_features) == TAXEL_KEYS
     assert all(tuple(ft.shape) == chw for ft in cfg.tactile_features.values())
-    assert cfg.tactile_taxels and cfg.tactile_channels == chw[0]
+    assert cfg.tactile_float and cfg.tactile_channels == chw[0]
     assert cfg.tactile_keys_2d == (TAXEL_KEYS if len(shape) == 2 else [])
     cfg.split_tactile_features()  # idempotent
     assert tuple(cfg.tactile_features[TAXEL_KEYS[0]].shape) == chw
@@ -117,10 +117,10 @@ def test_auto_detection_stays_image_only():
     assert set(TAXEL_KEYS) <= set(cfg.input_features)
 
 
-def test_a_1d_tactile_key_is_refused_naming_key_and_shape():
+def test_a_wrench_beside_taxel_sensors_is_refused_as_mixed_forms():
     wrench = "observation.tactile.wrench_left"
     feats = {**taxel_features(), wrench: PolicyFeature(FeatureType.STATE, (6,))}
-    with pytest.raises(ValueError, match=r"'observation.tactile.wrench_left'.*\(6,\).*later step"):
+    with pytest.raises(ValueError, match=r"mix forms.*'observation.tactile.wrench_left': 'vector'"):
         taxel_config(features=feats, tactile_keys=[*TAXEL_KEYS, wrench])
 
 
@@ -143,9 +143,7 @@ def test_mixed_image_and_taxel_sensors_are_refused():
         tactile_keys=[TAXEL_KEYS[0], "observation.images.tactile_left"],
         tactile_value_range=VALUE_RANGE,
     )
-    with pytest.raises(
-        ValueError, match=r"mix images and float taxel arrays.*observation.tactile.tactile_left"
-    ):
+    with pytest.raises(ValueError, match=r"mix forms.*observation.tactile.tactile_left.: .taxels.*image"):
         cfg.split_tactile_features()
 
 
@@ -272,7 +270,7 @@ def test_first_frame_references_of_taxel_sensors_are_not_quantised(tmp_path, sha
     repo_id, root = write_taxel_dataset(tmp_path / "taxels", shape, episodes=2, frames=3)
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     keys_2d = list(TAXEL_KEYS) if len(shape) == 2 else []
-    cache = EpisodeReferenceCache(meta, TAXEL_KEYS, prepare=lambda x: x, taxels=True, keys_2d=keys_2d)
+    cache = EpisodeReferenceCache(meta, TAXEL_KEYS, prepare=lambda x: x, form="taxels", keys_2d=keys_2d)
     refs = cache(torch.tensor([1, 0]), torch.device("cpu"))
     assert refs.dtype == torch.float32 and tuple(refs.shape) == (
         2,
@@ -345,7 +343,7 @@ def test_lerobot_train_on_taxel_sensors_then_load_and_act(tmp_path, shape, refer
     assert config["tactile_value_range"] == list(VALUE_RANGE)
 
     policy = CAATACTPolicy.from_pretrained(ckpt)
-    assert policy.config.tactile_taxels and policy.config.tactile_channels == (
+    assert policy.config.tactile_float and policy.config.tactile_channels == (
         shape[0] if len(shape) == 3 else 1
     )
     preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))

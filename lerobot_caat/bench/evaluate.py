@@ -21,13 +21,15 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from lerobot_caat.envs.configuration_caat_tactile import TACTILE_SENSORS, CaatTactileEnvConfig
+from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
+from lerobot_caat.envs.constants import TACTILE_OBS_GROUP
 
 ABLATION_NONE = "none"
 
 
 class TactileAblation(gym.Wrapper):
-    """Replace the tactile images of every observation (``frozen`` or ``shuffled``; ``none`` = pass)."""
+    """Replace what touch shows in every observation (``frozen`` or ``shuffled``; ``none`` = pass): the tactile
+    images (RGB form), or the taxel arrays and pad wrenches (``tactile_format="taxels"``)."""
 
     def __init__(self, env: gym.Env, mode: str, donor_seed_offset: int):
         super().__init__(env)
@@ -37,6 +39,10 @@ class TactileAblation(gym.Wrapper):
         self.donor_seed_offset = donor_seed_offset
         self._donor: dict[str, np.ndarray] | None = None
         self._t = 0
+        from lerobot_caat.scripts.collect import touch_array_names
+
+        self._rgb = env.unwrapped.tactile_format == "rgb"
+        self._touch = touch_array_names(env.unwrapped.tactile_format)
 
     def _donor_frames(self, seed: int) -> dict[str, np.ndarray]:
         from lerobot_caat.scripts.collect import expert_seed, run_expert_episode
@@ -46,19 +52,21 @@ class TactileAblation(gym.Wrapper):
         episode = run_expert_episode(
             base, donor_seed, expert_seed(donor_seed, 0), base.task_spec.max_episode_steps
         )
-        return {s: episode["arrays"][s] for s in TACTILE_SENSORS}
+        return {s: episode["arrays"][s] for s in self._touch}
 
     def _replace(self, obs: dict[str, Any]) -> dict[str, Any]:
         if self.mode == ABLATION_NONE:
             return obs
-        pixels = dict(obs["pixels"])
-        for s in TACTILE_SENSORS:
+        replaced = {}
+        for s in self._touch:
             if self.mode == "frozen":
-                pixels[s] = self._reference[s]
+                replaced[s] = self._reference[s]
             else:
                 frames = self._donor[s]
-                pixels[s] = frames[min(self._t, len(frames) - 1)]
-        return {**obs, "pixels": pixels}
+                replaced[s] = frames[min(self._t, len(frames) - 1)]
+        if self._rgb:  # images sit under "pixels"; the taxel form's arrays at the top level
+            return {**obs, "pixels": {**obs["pixels"], **replaced}}
+        return {**obs, **{f"{TACTILE_OBS_GROUP}.{s}": v for s, v in replaced.items()}}
 
     def reset(self, *, seed=None, options=None):
         if self.mode == "shuffled":

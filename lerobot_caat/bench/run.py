@@ -116,13 +116,21 @@ class GridRunner:
     def cell_path(self, cell: Cell) -> Path:
         return self.results / "cells" / f"{cell.cell_id}.json"
 
-    def dataset_root(self, task: str) -> Path:
+    def _dataset_name(self, task: str) -> str:
         c = self.grid.collect
-        return self.work / "data" / f"{task}_{c.num_episodes}ep_seed{c.seed}"
+        # The taxel form is another dataset (the collector refuses to mix forms in one).
+        form = (
+            ""
+            if self.grid.env.get("tactile_format", "rgb") == "rgb"
+            else f"_{self.grid.env['tactile_format']}"
+        )
+        return f"{task}{form}_{c.num_episodes}ep_seed{c.seed}"
+
+    def dataset_root(self, task: str) -> Path:
+        return self.work / "data" / self._dataset_name(task)
 
     def dataset_repo_id(self, task: str) -> str:
-        c = self.grid.collect
-        return f"local/{task.lower()}_{c.num_episodes}ep_seed{c.seed}"
+        return f"local/{self._dataset_name(task).lower()}"
 
     def train_dir(self, cell: Cell) -> Path:
         return self.work / "train" / self.grid.name / cell.cell_id
@@ -170,9 +178,12 @@ class GridRunner:
         out = self.train_dir(cell)
         settings = {**g.policy_overrides, **METHODS[cell.method][1]}
         if settings.get("reference_mode") == "image" and "reference_images" not in settings:
-            # The no-contact image per sensor that lerobot-caat-collect stores with the task's collection.
+            # The no-contact image per sensor that lerobot-caat-collect stores with the task's collection
+            # (.npy baselines in the taxel form), for the sensors the policy reads.
             folder = self.dataset_root(cell.task) / "meta" / "tactile_reference"
-            settings["reference_images"] = [str(folder / f"{sensor}.png") for sensor in TACTILE_SENSORS]
+            sensors = [k.rsplit(".", 1)[-1] for k in settings.get("tactile_keys") or TACTILE_SENSORS]
+            ext = "png" if self.grid.env.get("tactile_format", "rgb") == "rgb" else "npy"
+            settings["reference_images"] = [str(folder / f"{sensor}.{ext}") for sensor in sensors]
         overrides = cli_flags("policy", settings)
         episodes = ",".join(str(i) for i in range(cell.demos))
         return [

@@ -28,6 +28,21 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
         raise ValueError(f"`{name}` must be one of {list(choices)}, got {value!r}.")
 
 
+# Tactile forms encoded per element (one token per marker, one per vector), never resized.
+POINT_FORMS = ("markers", "vector")
+
+
+def float_tactile_form(shape: tuple[int, ...], split: bool = False) -> str | None:
+    """The form of a float tactile array of trailing ``shape``: "taxels" (C, H, W) / (H, W), "markers" (N, 2)
+    / (N, 3) (a 2-D shape whose last dim is 2 or 3), "vector" (D,); None if none fits. ``split``: the shape
+    stored in ``tactile_features``, where a (H, W) taxel array is already (1, H, W)."""
+    if len(shape) == 3:
+        return "taxels"
+    if len(shape) == 2:
+        return "markers" if split or shape[1] in (2, 3) else "taxels"
+    return "vector" if len(shape) == 1 and shape[0] > 0 else None
+
+
 def tactile_encoder_frozen(config) -> bool:
     """`freeze_tactile_encoder` of a CAAT config, else frozen for "timm" (the paper) and trained for "patch"."""
     if config.freeze_tactile_encoder is None:
@@ -39,24 +54,28 @@ def tactile_encoder_frozen(config) -> bool:
 class CAATConfig:
     """Contact-Aware Attention scaling and Tactile masking (CAAT) settings.
 
-    Tactile sensors are image streams (``observation.images.<name>``) or float taxel arrays (STATE features of
-    shape (C, H, W) or (H, W) named in ``tactile_keys``). They are split from the other inputs and kept in
+    Tactile sensors are image streams (``observation.images.<name>``) or float arrays named in ``tactile_keys``
+    (STATE features): taxel arrays (C, H, W) / (H, W), marker-displacement sets (N, 2) / (N, 3), or force /
+    wrench vectors (D,) (:attr:`tactile_form`). They are split from the other inputs and kept in
     ``tactile_features``; ``input_features`` keeps only what the stock backbone consumes.
     """
 
     # --- Tactile inputs ---
     # Use tactile sensing. False gives exactly the stock backbone on the cameras (tactile keys are dropped).
     use_tactile: bool = True
-    # Keys that are tactile sensors: images, or float taxel arrays (C, H, W) / (H, W). None: every visual key
-    # whose name contains "tactile" (images only). [] : none.
+    # Keys that are tactile sensors: images, or float arrays: taxels (C, H, W) / (H, W), marker sets (N, 2) /
+    # (N, 3) (a 2-D shape whose last dim is 2 or 3), force/wrench vectors (D,). One form per policy. None:
+    # every visual key whose name contains "tactile" (images only). [] : none.
     tactile_keys: list[str] | None = None
-    # Tactile features split out of `input_features` (filled from the dataset/env; saved with the checkpoint).
+    # Tactile features split out of `input_features` (filled from the dataset/env; saved with the checkpoint):
+    # images and taxels as (C, H, W), marker sets as (N, C), vectors as (D,).
     tactile_features: dict[str, PolicyFeature] = field(default_factory=dict)
     # Taxel keys recorded as (H, W) (filled by the split; saved with the checkpoint): their frames get C = 1.
     tactile_keys_2d: list[str] = field(default_factory=list)
-    # Taxel sensors only (required there): (lo, hi) of the raw values, mapped lo -> 0, hi -> 1 (then
-    # `tactile_normalization`: lo -> -1, hi -> +1). Fixed, never dataset std; values outside are not clipped.
-    tactile_value_range: tuple[float, float] | None = None
+    # Float sensors only (taxels, markers, vectors; required there): [lo, hi] of the raw values, mapped lo -> 0,
+    # hi -> 1 (then `tactile_normalization`: lo -> -1, hi -> +1), or [lo_1, hi_1, ..., lo_C, hi_C] per channel
+    # (a wrench's forces and torques). Fixed, never dataset std; values outside are not clipped.
+    tactile_value_range: list[float] | None = None
     # (height, width) every tactile frame (and its reference) is resized to before encoding. Paper: 256x256.
     tactile_image_size: tuple[int, int] = (64, 64)
     # Tactile pixel normalisation: "symmetric" maps [0, 1] to [-1, 1]; "none" keeps [0, 1]. Never dataset std.
@@ -105,6 +124,9 @@ class CAATConfig:
     # sequence with its position, as a key of self-attention and of the tactile readout. Default "drop":
     # measured 4-5 points better over 2 seeds (docs/results.md, pilot_masking).
     masked_tactile_tokens: str = "drop"
+    # Marker sets and vectors (no image to encode twice): a token (one marker; one vector) is kept when some
+    # channel moved at least this fraction of its `tactile_value_range` from the reference; else masked.
+    tactile_change_threshold: float = 0.05
     # With "drop": carry only the kept tactile tokens (each batch padded to its largest kept count), so encoder
     # and readout cost scale with the keep ratio. Exact: dropped tokens are no attention keys, nothing depends
     # on them. False keeps them in place as ignored keys (same outputs; for comparison and benchmarks).
@@ -186,11 +208,23 @@ class CAATConfig:
                 "every step."
             )
         if self.tactile_value_range is not None:
-            lo_hi = tuple(self.tactile_value_range)
-            if len(lo_hi) != 2 or not all(math.isfinite(v) for v in lo_hi) or not lo_hi[0] < lo_hi[1]:
+            values = tuple(self.tactile_value_range)
+            pairs = list(zip(values[::2], values[1::2], strict=False))
+            if (
+                not values
+                or len(values) % 2
+                or not all(math.isfinite(v) for v in values)
+                or not all(lo < hi for lo, hi in pairs)
+            ):
                 raise ValueError(
-                    f"`tactile_value_range` must be two finite numbers (lo, hi) with lo < hi, got {lo_hi}."
+                    "`tactile_value_range` must be finite numbers (lo, hi) with lo < hi, or one such pair per "
+                    f"channel (lo_1, hi_1, ..., lo_C, hi_C), got {values}."
                 )
+        if not 0.0 <= self.tactile_change_threshold <= 1.0:
+            raise ValueError(
+                "`tactile_change_threshold` (a fraction of `tactile_value_range`) must be in [0, 1], got "
+                f"{self.tactile_change_threshold}."
+            )
         if self.reference_mode == "key" and not self.reference_keys:
             raise ValueError(
                 "`reference_mode='key'` needs `reference_keys` (one recorded key per tactile key)."
@@ -251,66 +285,94 @@ class CAATConfig:
         self._validate_tactile_features()
 
     def _tactile_feature(self, key: str, ft: PolicyFeature) -> PolicyFeature:
-        """The tactile feature of ``key``: images as they are; taxel arrays (STATE) as (C, H, W)."""
+        """The tactile feature of ``key``: images as they are; float arrays (STATE) as taxels (C, H, W), marker
+        sets (N, C) or vectors (D,) (:func:`float_tactile_form`)."""
         shape = tuple(ft.shape)
         if ft.type is FeatureType.VISUAL:
             return ft
-        if ft.type is FeatureType.STATE and len(shape) in (2, 3):
-            if len(shape) == 2:  # (H, W): one channel; the frames get their channel dim in the tactile step
-                if key not in self.tactile_keys_2d:
-                    self.tactile_keys_2d.append(key)
-                shape = (1, *shape)
-            return PolicyFeature(type=FeatureType.STATE, shape=shape)
-        raise ValueError(
-            f"tactile key {key!r} is a {ft.type.value} feature of shape {shape}: a tactile sensor must be an "
-            "image (C, H, W) or a float taxel array of shape (C, H, W) or (H, W). 1-D tactile signals "
-            "(wrenches, marker sets) are not supported yet (a later step); leave them out of `tactile_keys`."
-        )
+        form = float_tactile_form(shape) if ft.type is FeatureType.STATE else None
+        if form is None:
+            raise ValueError(
+                f"tactile key {key!r} is a {ft.type.value} feature of shape {shape}: a tactile sensor must be an "
+                "image (C, H, W) or a float array: taxels (C, H, W) / (H, W), a marker set (N, 2) / (N, 3), or "
+                "a force / wrench vector (D,)."
+            )
+        if (
+            form == "taxels" and len(shape) == 2
+        ):  # (H, W): the frames get their channel dim in the tactile step
+            if key not in self.tactile_keys_2d:
+                self.tactile_keys_2d.append(key)
+            shape = (1, *shape)
+        return PolicyFeature(type=FeatureType.STATE, shape=shape)
 
     @property
-    def tactile_taxels(self) -> bool:
-        """True when the tactile sensors are float taxel arrays (not images)."""
+    def tactile_form(self) -> str:
+        """The form of the tactile sensors (one per policy): "image", "taxels", "markers" or "vector"."""
+        for ft in self.tactile_features.values():
+            if ft.type is not FeatureType.VISUAL:
+                return float_tactile_form(tuple(ft.shape), split=True)
+        return "image"
+
+    @property
+    def tactile_float(self) -> bool:
+        """True when the tactile sensors are float arrays (taxels, markers, vectors), not images."""
         return any(ft.type is not FeatureType.VISUAL for ft in self.tactile_features.values())
+
+    @property
+    def tactile_frame_size(self) -> tuple[int, int]:
+        """(H, W) of a prepared tactile frame: `tactile_image_size` for images and taxels; (1, N) for a set of
+        N markers laid out as (C, 1, N); (1, 1) for a vector laid out as (D, 1, 1) (never resized)."""
+        form = self.tactile_form
+        if form in POINT_FORMS:
+            shape = tuple(next(iter(self.tactile_features.values())).shape)
+            return (1, shape[0]) if form == "markers" else (1, 1)
+        return tuple(self.tactile_image_size)
 
     def _validate_tactile_features(self) -> None:
         if not self.has_tactile:
             return
         kinds = {
-            k: "image" if ft.type is FeatureType.VISUAL else "taxel array"
+            k: "image" if ft.type is FeatureType.VISUAL else float_tactile_form(tuple(ft.shape), split=True)
             for k, ft in self.tactile_features.items()
         }
         if len(set(kinds.values())) > 1:
             raise ValueError(
-                f"tactile sensors mix images and float taxel arrays ({kinds}): they share one encoder and one "
-                "normalisation. Train on one form (put the others out of `tactile_keys`)."
+                f"tactile sensors mix forms ({kinds}): they share one encoder and one normalisation. Train on "
+                "one form (put the others out of `tactile_keys`)."
             )
-        if self.tactile_taxels and self.tactile_value_range is None:
+        shapes = {k: tuple(ft.shape) for k, ft in self.tactile_features.items()}
+        form = self.tactile_form
+        if self.tactile_float and self.tactile_value_range is None:
             raise ValueError(
-                f"tactile sensors {list(self.tactile_features)} are float taxel arrays: set "
+                f"tactile sensors {list(self.tactile_features)} are float arrays ({form}): set "
                 "`tactile_value_range=[lo, hi]` (the raw range mapped to [-1, 1]; e.g. "
-                "`--policy.tactile_value_range=[0,1.5]` for depth in mm)."
+                "`--policy.tactile_value_range=[0,1.5]` for depth in mm), or one pair per channel."
             )
-        if not self.tactile_taxels and self.tactile_value_range is not None:
+        if not self.tactile_float and self.tactile_value_range is not None:
             raise ValueError(
-                f"`tactile_value_range` {tuple(self.tactile_value_range)} applies to float taxel sensors, but "
+                f"`tactile_value_range` {tuple(self.tactile_value_range)} applies to float tactile sensors, but "
                 f"the tactile sensors {list(self.tactile_features)} are images (always [0, 1]): unset it."
             )
-        if self.tactile_taxels and self.reference_mode == "image":
+        if self.tactile_float and self.reference_mode == "image":
             bad = [p for p in self.reference_images or [] if not str(p).endswith(".npy")]
             if bad:
                 raise ValueError(
-                    f"`reference_images` {bad}: taxel sensors need .npy references (float arrays of the "
+                    f"`reference_images` {bad}: float tactile sensors need .npy references (float arrays of the "
                     "sensor's shape, e.g. the collector's meta/tactile_reference/<name>.npy), not images."
                 )
-        shapes = {k: tuple(ft.shape) for k, ft in self.tactile_features.items()}
-        bad = {k: s for k, s in shapes.items() if len(s) != 3}
-        if bad:
-            raise ValueError(f"tactile features must be (C, H, W) images, got {bad}.")
-        channels = {s[0] for s in shapes.values()}
-        if len(channels) != 1:
+        channels = {k: self._channels(s) for k, s in shapes.items()}
+        if len(set(channels.values())) != 1:
             raise ValueError(
                 f"all tactile sensors share one encoder and must have the same channel count; got {shapes}."
             )
+        n_values = len(self.tactile_value_range or ())
+        if n_values > 2 and n_values != 2 * self.tactile_channels:
+            raise ValueError(
+                f"`tactile_value_range` has {n_values} numbers: give one (lo, hi) pair, or one per channel "
+                f"({2 * self.tactile_channels} numbers for the {self.tactile_channels}-channel sensors {shapes})."
+            )
+        if form in POINT_FORMS:
+            self._validate_point_form(form, shapes)
         n = len(self.tactile_features)
         for name in ("reference_keys", "reference_images"):
             value = getattr(self, name)
@@ -327,7 +389,28 @@ class CAATConfig:
         """Whether the tactile encoder is frozen (:func:`tactile_encoder_frozen`)."""
         return tactile_encoder_frozen(self)
 
+    def _validate_point_form(self, form: str, shapes: dict[str, tuple[int, ...]]) -> None:
+        """Marker sets and vectors: stacked as they are (no resizing), one token per marker / per vector."""
+        if len(set(shapes.values())) != 1:
+            raise ValueError(
+                f"{form} sensors are stacked as recorded (no resizing) and must share one shape; got {shapes}."
+            )
+        if self.tactile_encoder != "patch":
+            raise ValueError(
+                f"`tactile_encoder={self.tactile_encoder!r}`: {form} sensors {list(shapes)} are encoded per "
+                "marker / per vector by the trainable point encoder; set `tactile_encoder=patch` (a ViT takes "
+                "images)."
+            )
+        if self.tactile_token_grid is not None:
+            raise ValueError(
+                f"`tactile_token_grid` {tuple(self.tactile_token_grid)} pools an image's token grid; {form} "
+                f"sensors {list(shapes)} have one token per marker / per vector: unset it."
+            )
+
+    def _channels(self, shape: tuple[int, ...]) -> int:
+        return shape[1] if len(shape) == 2 else shape[0]  # (N, C) markers; (C, H, W) and (D,) lead
+
     @property
     def tactile_channels(self) -> int:
-        """Channel count shared by all tactile sensors."""
-        return next(iter(self.tactile_features.values())).shape[0]
+        """Channel count shared by all tactile sensors (a vector's D; a marker set's 2 or 3)."""
+        return self._channels(tuple(next(iter(self.tactile_features.values())).shape))

@@ -15,16 +15,19 @@ class ContactDetector(nn.Module):
     """Per-sensor contact logit from the absolute difference to the no-contact reference.
 
     Average *and* max pooling: a contact patch may cover a few pixels, which an average alone dilutes.
+    ``pointwise``: for marker sets (C, 1, N) and vectors (D, 1, 1), whose neighbouring columns are no image
+    neighbours: 1x1 convolutions (a per-marker MLP) before the same pooling.
     """
 
-    def __init__(self, in_channels: int, channels: int = 16, hidden: int = 64):
+    def __init__(self, in_channels: int, channels: int = 16, hidden: int = 64, pointwise: bool = False):
         super().__init__()
+        k1, k2, stride = (1, 1, 1) if pointwise else (5, 3, 2)
         self.features = nn.Sequential(
-            nn.Conv2d(in_channels, channels, 5, stride=2, padding=2),
+            nn.Conv2d(in_channels, channels, k1, stride=stride, padding=k1 // 2),
             nn.ReLU(),
-            nn.Conv2d(channels, 2 * channels, 3, stride=2, padding=1),
+            nn.Conv2d(channels, 2 * channels, k2, stride=stride, padding=k2 // 2),
             nn.ReLU(),
-            nn.Conv2d(2 * channels, 2 * channels, 3, stride=2, padding=1),
+            nn.Conv2d(2 * channels, 2 * channels, k2, stride=stride, padding=k2 // 2),
             nn.ReLU(),
         )
         self.head = nn.Sequential(nn.Linear(4 * channels, hidden), nn.ReLU(), nn.Linear(hidden, 1))

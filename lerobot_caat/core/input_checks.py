@@ -111,7 +111,7 @@ def policy_input_specs(config, tactile_prepared: bool) -> list[InputSpec]:
     """:func:`input_specs` of a CAAT config (any backbone) for the batch its policy receives."""
     check_size, optional = camera_rules(config)
     tactile_keys = config.tactile_sensor_keys if config.has_tactile else []
-    tactile_shape = (config.tactile_channels, *config.tactile_image_size) if tactile_keys else None
+    tactile_shape = (config.tactile_channels, *config.tactile_frame_size) if tactile_keys else None
     return input_specs(
         config.input_features,
         tactile_keys,

@@ -72,6 +72,15 @@ def find_eval_results(output_dir: str | Path | None) -> list[dict]:
     return results
 
 
+# Axes of a tactile feature's shape, and what the sensors are, per form (``CAATConfig.tactile_form``).
+_FORM_AXES = {"image": "C, H, W", "taxels": "C, H, W", "markers": "N markers, C", "vector": "D"}
+_FORM_NAMES = {
+    "taxels": "taxel arrays",
+    "markers": "marker-displacement sets",
+    "vector": "force / wrench vectors",
+}
+
+
 def _shape(feature) -> str:
     return "(" + ", ".join(str(int(d)) for d in feature.shape) + ")"
 
@@ -80,15 +89,20 @@ def _touch_section(config) -> list[str]:
     lines = ["## Touch", ""]
     if not config.has_tactile:
         return [*lines, "This checkpoint was trained **without** tactile input (`use_tactile=false`).", ""]
-    lines += ["| Tactile key | Shape (C, H, W) |", "| --- | --- |"]
+    form = config.tactile_form
+    lines += [f"| Tactile key | Shape ({_FORM_AXES[form]}) |", "| --- | --- |"]
     lines += [f"| `{k}` | `{_shape(ft)}` |" for k, ft in config.tactile_features.items()]
-    h, w = config.tactile_image_size
-    lines += ["", f"Every tactile frame and its reference are resized to {h}x{w} and mapped to [-1, 1]"]
+    if form in ("markers", "vector"):
+        lines += ["", "Every tactile array and its reference are mapped to [-1, 1], never resized"]
+    else:
+        h, w = config.tactile_image_size
+        lines += ["", f"Every tactile frame and its reference are resized to {h}x{w} and mapped to [-1, 1]"]
     lines[-1] += f" (`tactile_normalization={config.tactile_normalization}`; never dataset statistics)."
-    if config.tactile_taxels:
-        lo, hi = config.tactile_value_range
+    if config.tactile_float:
+        values = list(config.tactile_value_range)
+        span = f"{values[0]} -> {values[1]}" if len(values) == 2 else f"per channel {values}"
         lines[-1] += (
-            f" The sensors are float taxel arrays: raw values {lo} -> {hi} span that range (not clipped)."
+            f" The sensors are float {_FORM_NAMES[form]}: raw values {span} span that range (not clipped)."
         )
     reference = {
         "first_frame": "the first tactile frame of each episode (captured after `policy.reset()`; the "

@@ -22,7 +22,7 @@ from lerobot_caat.core.contact_detector import contact_loss_and_accuracy
 from lerobot_caat.core.input_checks import check_inputs, policy_input_specs
 from lerobot_caat.core.model_card import CARD_TAGS, caat_card_sections, find_eval_results, with_caat_sections
 from lerobot_caat.core.reference import EpisodeReference, EpisodeReferenceCache
-from lerobot_caat.core.tactile_images import batch_taxel_frame, check_tactile_frame, tactile_transform
+from lerobot_caat.core.tactile_images import batch_tactile_frame, check_tactile_frame, tactile_transform
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens
 
 logger = logging.getLogger(__name__)
@@ -128,7 +128,7 @@ class CAATPolicyMixin:
                 type(self).__name__,
             )
             self._warned_unprepared = True
-        batch = self._raw_taxel_frames(batch)
+        batch = self._raw_float_frames(batch)
         prepare = tactile_transform(self.config)
         for key in self.config.tactile_sensor_keys:
             if key in batch:
@@ -137,14 +137,17 @@ class CAATPolicyMixin:
         batch[TACTILE_PREPARED_KEY] = torch.ones((), dtype=torch.bool)
         return batch
 
-    def _raw_taxel_frames(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """A shallow copy of ``batch`` whose raw taxel frames are (B, ..., C, H, W), as the tactile step makes
-        them (:func:`batch_taxel_frame`); image frames unchanged."""
+    def _raw_float_frames(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """A shallow copy of ``batch`` whose raw float arrays are (B, ..., C, H, W) frames, as the tactile step
+        makes them (:func:`batch_tactile_frame`); image frames unchanged."""
         batch = dict(batch)
-        if self.config.tactile_taxels:
-            for key in self.config.tactile_sensor_keys:
+        config = self.config
+        if config.tactile_float:
+            for key in config.tactile_sensor_keys:
                 if isinstance(batch.get(key), Tensor):
-                    batch[key] = batch_taxel_frame(batch[key], key in self.config.tactile_keys_2d)
+                    batch[key] = batch_tactile_frame(
+                        batch[key], config.tactile_form, key in config.tactile_keys_2d
+                    )
         return batch
 
     def gather_tactile(self, batch: dict[str, Tensor]) -> TactileInputs:
@@ -230,7 +233,7 @@ class CAATPolicyMixin:
                 meta,
                 self.config.tactile_sensor_keys,
                 tactile_transform(self.config),
-                taxels=self.config.tactile_taxels,
+                form=self.config.tactile_form,
                 keys_2d=self.config.tactile_keys_2d,
             )
         reference = self._reference_cache(episode_index, tactile.device).to(tactile.dtype)
@@ -319,8 +322,8 @@ class CAATPolicyMixin:
         if getattr(self, "_inference_inputs_checked", False):
             return
         prepared = TACTILE_PREPARED_KEY in batch
-        if not prepared:  # raw taxel frames are checked in the form the tactile transform takes them
-            batch = self._raw_taxel_frames(batch)
+        if not prepared:  # raw float arrays are checked in the layout the tactile transform takes them
+            batch = self._raw_float_frames(batch)
         specs = policy_input_specs(self.config, tactile_prepared=prepared)
         # float32 is what the preprocessor gives; the parameters' dtype is fine too (e.g. a bf16 pipeline).
         dtypes = tuple(dict.fromkeys((torch.float32, next(self.parameters()).dtype)))

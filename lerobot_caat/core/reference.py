@@ -22,24 +22,36 @@ import torch
 from PIL import Image
 from torch import Tensor
 
+from lerobot_caat.core.tactile_images import tactile_frame_layout
+
 logger = logging.getLogger(__name__)
 
 
-def load_reference_image(path: str | Path) -> Tensor:
-    """An image file as a (C, H, W) uint8 tensor (RGB, or 1 channel for grayscale files), or a ``.npy`` taxel
-    array (C, H, W) / (H, W) as a (C, H, W) float32 tensor (a 2-D array is one channel)."""
+# What a `.npy` reference must be for each float form: (accepted ndims, description).
+_NPY_SHAPES = {
+    "taxels": ((2, 3), "(C, H, W) or (H, W) taxel array"),
+    "markers": ((2,), "(N, C) marker set"),
+    "vector": ((1,), "(D,) vector"),
+}
+
+
+def load_reference_image(path: str | Path, form: str = "taxels") -> Tensor:
+    """An image file as a (C, H, W) uint8 tensor (RGB, or 1 channel for grayscale files), or a ``.npy`` float
+    array laid out as a (C, H, W) float32 frame: of the sensors' ``form`` (taxels (C, H, W) / (H, W), a 2-D
+    array being one channel; markers (N, C) -> (C, 1, N); vectors (D,) -> (D, 1, 1))."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"reference image {str(path)!r} does not exist.")
     if path.suffix == ".npy":
         array = np.load(path)
-        if array.ndim not in (2, 3) or not np.issubdtype(array.dtype, np.number):
+        ndims, what = _NPY_SHAPES.get(form, _NPY_SHAPES["taxels"])
+        if array.ndim not in ndims or not np.issubdtype(array.dtype, np.number):
             raise ValueError(
                 f"reference array {str(path)!r} has shape {array.shape} and dtype {array.dtype}, expected a "
-                "numeric (C, H, W) or (H, W) taxel array."
+                f"numeric {what}."
             )
-        array = array[None] if array.ndim == 2 else array
-        return torch.from_numpy(array.astype(np.float32))
+        frame = torch.from_numpy(array.astype(np.float32))
+        return tactile_frame_layout(frame, form if form in _NPY_SHAPES else "taxels", two_d=array.ndim == 2)
     with Image.open(path) as img:
         array = np.asarray(img.convert("L") if img.mode in ("L", "I", "I;16", "F") else img.convert("RGB"))
     if array.ndim == 2:
@@ -49,7 +61,7 @@ def load_reference_image(path: str | Path) -> Tensor:
 
 class EpisodeReferenceCache:
     """First frame of each training episode, per tactile key, loaded lazily and kept as uint8 (images) or
-    float32 (taxel arrays, ``taxels``).
+    float32 (float arrays of ``form`` "taxels", "markers" or "vector", laid out as (C, H, W) frames).
 
     Dataset images decode to ``uint8 / 255`` exactly, so storing uint8 loses nothing and keeps a
     150-episode, two-sensor, 256x256 cache under 60 MB. Taxel arrays are raw floats: quantising them would
@@ -61,13 +73,13 @@ class EpisodeReferenceCache:
         dataset_meta,
         tactile_keys: list[str],
         prepare: Callable[[Tensor], Tensor],
-        taxels: bool = False,
+        form: str = "image",
         keys_2d: list[str] | None = None,
     ):
         self.meta = dataset_meta
         self.tactile_keys = list(tactile_keys)
         self.prepare = prepare
-        self.taxels = taxels
+        self.form = form
         self.keys_2d = set(keys_2d or [])
         self._frames: dict[int, Tensor] = {}
         self._dataset = None
@@ -88,9 +100,9 @@ class EpisodeReferenceCache:
         for key in self.tactile_keys:
             if key not in item:
                 raise KeyError(f"tactile key {key!r} missing from the dataset; it has {sorted(item)}.")
-            if self.taxels:
+            if self.form != "image":
                 frame = item[key].to(torch.float32)
-                frames.append(frame.unsqueeze(-3) if key in self.keys_2d else frame)
+                frames.append(tactile_frame_layout(frame, self.form, key in self.keys_2d))
             else:
                 frames.append((item[key] * 255.0).round().clamp(0, 255).to(torch.uint8))
         return torch.stack(frames)

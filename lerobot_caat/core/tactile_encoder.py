@@ -17,7 +17,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from lerobot_caat.core.checkpoint_loading import weights_come_from_checkpoint
-from lerobot_caat.core.config import tactile_encoder_frozen
+from lerobot_caat.core.config import POINT_FORMS, tactile_encoder_frozen
 
 logger = logging.getLogger(__name__)
 
@@ -223,7 +223,12 @@ class TactileEncoder(nn.Module):
 
     def __init__(self, config, in_channels: int):
         super().__init__()
-        if config.tactile_encoder == "patch":
+        if config.tactile_form in POINT_FORMS:
+            # Marker sets (C, 1, N) and vectors (D, 1, 1): the patch encoder with 1x1 patches is a per-marker
+            # (per-vector) MLP, one token each, in the layout the mask and the readout expect.
+            self.backbone = PatchTactileEncoder(in_channels, config.tactile_encoder_dim, patch_size=1)
+            native = tuple(config.tactile_frame_size)
+        elif config.tactile_encoder == "patch":
             self.backbone = PatchTactileEncoder(
                 in_channels, config.tactile_encoder_dim, config.tactile_patch_size
             )

@@ -40,19 +40,21 @@ def prepare_tactile(
     frame: Tensor,
     image_size: tuple[int, int],
     normalization: str,
-    value_range: tuple[float, float] | None = None,
+    value_range: tuple[float, ...] | None = None,
 ) -> Tensor:
     """Resize a (..., C, H, W) tactile frame to ``image_size`` and normalise it.
 
-    Images (``value_range`` None): values in [0, 1]; uint8 frames are scaled to [0, 1] first. Taxel arrays
-    (``value_range`` = (lo, hi)): raw float values, mapped lo -> 0, hi -> 1 (not clipped), with no /255.
-    Then "symmetric" maps [0, 1] to [-1, 1]. Both are fixed affine maps, so an untouched sensor (per-pixel
-    std 0 over the dataset) never causes a division by zero, and ImageNet statistics (meaningless for gel
-    images or taxels) are never applied. Resizing is bilinear with antialiasing, a linear map too, so a
-    4x4 taxel grid becomes an image-sized frame for the encoder and detector.
+    Images (``value_range`` None): values in [0, 1]; uint8 frames are scaled to [0, 1] first. Float arrays
+    (``value_range`` = (lo, hi), or (lo_1, hi_1, ..., lo_C, hi_C) per channel): raw values, mapped lo -> 0,
+    hi -> 1 (not clipped), with no /255. Then "symmetric" maps [0, 1] to [-1, 1]. Both are fixed affine maps,
+    so an untouched sensor (per-pixel std 0 over the dataset) never causes a division by zero, and ImageNet
+    statistics (meaningless for gel images or taxels) are never applied. Resizing is bilinear with
+    antialiasing, a linear map too, so a 4x4 taxel grid becomes an image-sized frame for the encoder and
+    detector; marker sets and vectors are laid out at their own size (see :func:`tactile_frame_layout`) and
+    never resized.
     """
     if value_range is not None:
-        lo, hi = value_range
+        lo, hi = _range_bounds(value_range, frame)
         frame = (frame.float() - lo) / (hi - lo)
     elif frame.dtype == torch.uint8:
         frame = frame.float() / 255.0
@@ -71,29 +73,61 @@ def prepare_tactile(
     return frame
 
 
-def tactile_value_range(config) -> tuple[float, float] | None:
-    """The (lo, hi) range map of a CAAT config's taxel sensors; None for image sensors."""
-    if not config.tactile_taxels:
+def _range_bounds(value_range: tuple[float, ...], frame: Tensor) -> tuple[float | Tensor, float | Tensor]:
+    """(lo, hi) of a range map: two floats, or (C, 1, 1) tensors for a per-channel range."""
+    if len(value_range) == 2:
+        return float(value_range[0]), float(value_range[1])
+    bounds = torch.tensor(value_range, dtype=torch.float32, device=frame.device).view(-1, 2, 1, 1)
+    if bounds.shape[0] != frame.shape[-3]:
+        raise ValueError(
+            f"`tactile_value_range` gives {bounds.shape[0]} per-channel ranges for a {frame.shape[-3]}-channel "
+            f"tactile frame of shape {tuple(frame.shape)}."
+        )
+    return bounds[:, 0], bounds[:, 1]
+
+
+def tactile_value_range(config) -> tuple[float, ...] | None:
+    """The range map of a CAAT config's float sensors, (lo, hi) or per channel; None for image sensors."""
+    if not config.tactile_float:
         return None
     return tuple(float(v) for v in config.tactile_value_range)
 
 
 def tactile_transform(config) -> Callable[[Tensor], Tensor]:
-    """:func:`prepare_tactile` bound to a CAAT config's size, normalisation and taxel value range."""
+    """:func:`prepare_tactile` bound to a CAAT config's frame size, normalisation and value range."""
     return partial(
         prepare_tactile,
-        image_size=tuple(config.tactile_image_size),
+        image_size=tuple(config.tactile_frame_size),
         normalization=config.tactile_normalization,
         value_range=tactile_value_range(config),
     )
 
 
-def batch_taxel_frame(frame: Tensor, two_d: bool) -> Tensor:
-    """A raw taxel frame as (B, ..., C, H, W).
+# Trailing dims of one raw (unbatched) frame per form; (H, W) taxel arrays have 2.
+_RAW_NDIM = {"taxels": 3, "markers": 2, "vector": 1}
 
-    An unbatched frame ((C, H, W), or (H, W) for a sensor recorded as (H, W): ``two_d``) gets a batch dim of
-    1, as LeRobot's ``to_batch_processor`` gives ``observation.images.*`` only; a ``two_d`` one a channel dim.
+
+def tactile_frame_layout(frame: Tensor, form: str, two_d: bool = False) -> Tensor:
+    """A raw float tactile array (any leading dims) laid out as a (..., C, H, W) frame.
+
+    Taxels: (..., C, H, W) as they are, (..., H, W) (``two_d``) with a channel dim of 1. Marker sets
+    (..., N, C) -> (..., C, 1, N): one column per marker. Vectors (..., D) -> (..., D, 1, 1). Images: unchanged.
     """
-    if frame.ndim == (2 if two_d else 3):
+    if form == "taxels":
+        return frame.unsqueeze(-3) if two_d else frame
+    if form == "markers":
+        return frame.transpose(-1, -2).unsqueeze(-2)
+    if form == "vector":
+        return frame[..., None, None]
+    return frame
+
+
+def batch_tactile_frame(frame: Tensor, form: str, two_d: bool = False) -> Tensor:
+    """A raw float tactile array as a (B, ..., C, H, W) frame (:func:`tactile_frame_layout`).
+
+    An unbatched array gets a batch dim of 1 first, as LeRobot's ``to_batch_processor`` batches
+    ``observation.images.*`` and ``observation.state`` only.
+    """
+    if form in _RAW_NDIM and frame.ndim == _RAW_NDIM[form] - (1 if two_d else 0):
         frame = frame.unsqueeze(0)
-    return frame.unsqueeze(-3) if two_d else frame
+    return tactile_frame_layout(frame, form, two_d)

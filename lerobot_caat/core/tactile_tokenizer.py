@@ -11,13 +11,15 @@ import logging
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from lerobot_caat.core.checkpoint_loading import weights_come_from_checkpoint
+from lerobot_caat.core.config import POINT_FORMS
 from lerobot_caat.core.contact_detector import ContactDetector, load_contact_detector
 from lerobot_caat.core.feature_cache import CachedFrames, FrameFeatureCache, frame_fingerprints, frame_keys
 from lerobot_caat.core.fusion import ContactScaling, ModalityGate
-from lerobot_caat.core.masking import dynamic_tactile_mask
+from lerobot_caat.core.masking import changed_elements, dynamic_tactile_mask
 from lerobot_caat.core.reference import ReferenceFeatureCache
 from lerobot_caat.core.tactile_encoder import TactileEncoder
 from lerobot_caat.core.token_packing import tactile_sequence
@@ -73,7 +75,9 @@ class CAATModule(nn.Module):
         self.sensor_embed = nn.Embedding(len(self.sensor_keys), dim_model)
         rows, cols = self.encoder.token_grid
         self.register_buffer("grid_pos", sincos_2d(rows, cols, dim_model), persistent=False)
-        self.contact_detector = ContactDetector(channels, config.contact_detector_channels)
+        self.contact_detector = ContactDetector(
+            channels, config.contact_detector_channels, pointwise=config.tactile_form in POINT_FORMS
+        )
         # A checkpoint of this policy holds the detector's weights: while one is loaded the file is read only
         # if the checkpoint lacks them (a stock backbone's checkpoint; `load_deferred_parts`).
         self._detector_deferred = bool(config.contact_detector_path) and weights_come_from_checkpoint()
@@ -180,13 +184,16 @@ class CAATModule(nn.Module):
         feats = self.encode(tactile)
         if reference_features is None:
             reference_features = self.encode_reference(reference)
+        config = self.config
         with torch.no_grad():  # the mask is boolean: no gradient flows through the similarities
-            if self.config.tactile_masking:
-                keep, similarity = dynamic_tactile_mask(feats, reference_features, self.config.mask_threshold)
+            if config.tactile_masking and config.tactile_form in POINT_FORMS:
+                similarity = F.cosine_similarity(feats, reference_features.expand_as(feats), dim=-1)
+                span = 2.0 if config.tactile_normalization == "symmetric" else 1.0
+                keep = changed_elements(tactile, reference, config.tactile_change_threshold, span)
+            elif config.tactile_masking:
+                keep, similarity = dynamic_tactile_mask(feats, reference_features, config.mask_threshold)
             else:
-                similarity = torch.nn.functional.cosine_similarity(
-                    feats, reference_features.expand_as(feats), dim=-1
-                )
+                similarity = F.cosine_similarity(feats, reference_features.expand_as(feats), dim=-1)
                 keep = torch.ones_like(similarity, dtype=torch.bool)
             logits = self.contact_detector(tactile, reference) if with_detector else None
         return CachedFrames(features=feats, keep=keep, similarity=similarity, contact_logits=logits)

@@ -4,7 +4,10 @@ The score of a frame and sensor is the **fraction of gel pixels that changed**: 
 policy's tactile transform (:func:`~lerobot_caat.core.tactile_images.prepare_tactile`, resize to
 ``tactile_image_size``; measured in [0, 1] pixel units, before the fixed ``symmetric`` map, which would
 only double the differences), the absolute difference is averaged over the colour channels, and the score
-is the fraction of pixels where it exceeds ``pixel_epsilon``. Sensor noise and slow illumination drift move
+is the fraction of pixels where it exceeds ``pixel_epsilon``. Float sensors (taxel arrays, marker sets,
+force / wrench vectors, named in ``tactile_keys``) are laid out and mapped by the policy's fixed
+``tactile_value_range`` the same way, so their changes are fractions of that range and the score is the
+fraction of taxels (markers; for a vector 0 or 1) that changed. Sensor noise and slow illumination drift move
 a pixel by a few levels and almost never cross epsilon, so out of contact the score is ~0 whatever the
 noise; a contact patch changes many pixels by far more than epsilon. A mean absolute difference (``score=
 mean_abs``) is offered for comparison: it adds noise over the whole gel and dilutes a small patch.
@@ -22,7 +25,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lerobot_caat.core.tactile_images import prepare_tactile
+from lerobot_caat.core.config import POINT_FORMS, float_tactile_form
+from lerobot_caat.core.reference import load_reference_image
+from lerobot_caat.core.tactile_images import prepare_tactile, tactile_frame_layout
 from lerobot_caat.pretrain.data import dataset_tactile_keys
 
 SCORES = ("changed_fraction", "mean_abs")
@@ -40,8 +45,12 @@ class ContactScoreConfig:
     # Per-pixel change (in [0, 1] units, 0.06 ~ 15 of 255 levels) that counts as changed: above the suite's
     # sensor noise (std 2 levels) plus illumination drift (<= 4 levels), far below a contact (> 40 levels).
     pixel_epsilon: float = 0.06
-    # (height, width) frames are resized to, as the policy's `tactile_image_size`.
+    # (height, width) frames are resized to, as the policy's `tactile_image_size` (images and taxel arrays;
+    # marker sets and vectors are never resized).
     tactile_image_size: tuple[int, int] = (64, 64)
+    # Float sensors (taxels, markers, vectors; required there): the policy's `tactile_value_range`, [lo, hi]
+    # or one pair per channel. Changes (and `pixel_epsilon`) are then fractions of that range.
+    tactile_value_range: list[float] | None = None
 
     def validate(self) -> None:
         if self.score not in SCORES:
@@ -50,14 +59,48 @@ class ContactScoreConfig:
             raise ValueError(f"`pixel_epsilon={self.pixel_epsilon}` must be in (0, 1) ([0, 1] pixel units).")
 
 
-def contact_score(frames: Tensor, reference: Tensor, cfg: ContactScoreConfig) -> Tensor:
-    """(..., C, H, W) frames and references (uint8 or float in [0, 1]) -> (...) scores."""
-    size = tuple(cfg.tactile_image_size)
-    diff = (prepare_tactile(frames, size, "none") - prepare_tactile(reference, size, "none")).abs()
+def contact_score(frames: Tensor, reference: Tensor, cfg: ContactScoreConfig, form: str = "image") -> Tensor:
+    """(..., C, H, W) frames and references -> (...) scores. Images: uint8 or float in [0, 1]; float forms
+    (``form`` "taxels", "markers", "vector"): raw values laid out as frames, mapped by the value range."""
+    size = tuple(frames.shape[-2:]) if form in POINT_FORMS else tuple(cfg.tactile_image_size)
+    value_range = None if form == "image" else tuple(float(v) for v in cfg.tactile_value_range)
+    prepare = lambda x: prepare_tactile(x, size, "none", value_range)  # noqa: E731
+    diff = (prepare(frames) - prepare(reference)).abs()
     per_pixel = diff.mean(dim=-3)
     if cfg.score == "mean_abs":
         return per_pixel.mean(dim=(-2, -1))
     return (per_pixel > cfg.pixel_epsilon).float().mean(dim=(-2, -1))
+
+
+def sensor_form(meta, keys: list[str], cfg: ContactScoreConfig) -> str:
+    """The form of the sensors ``keys`` of a dataset: "image", or the float form of their shape (one form)."""
+    forms = {}
+    for key in keys:
+        ft = meta.features[key]
+        forms[key] = "image" if ft["dtype"] in ("image", "video") else float_tactile_form(tuple(ft["shape"]))
+    if None in forms.values() or len(set(forms.values())) != 1:
+        raise ValueError(
+            f"`tactile_keys` {keys} must be one form: images, taxel arrays (C, H, W) / (H, W), marker sets "
+            f"(N, 2|3) or vectors (D,); got {forms}."
+        )
+    form = forms[keys[0]]
+    if form != "image" and cfg.tactile_value_range is None:
+        raise ValueError(
+            f"`tactile_keys` {keys} are float {form}: pass the policy's `--tactile_value_range=[lo,hi]` (or one "
+            "pair per channel), the fixed map the changes are measured in."
+        )
+    if form == "image" and cfg.tactile_value_range is not None:
+        raise ValueError(f"`--tactile_value_range` applies to float sensors; {keys} are images: unset it.")
+    return form
+
+
+def float_tactile_keys(meta, wanted: list[str] | None) -> list[str] | None:
+    """``wanted`` when it names float (non-image) features of the dataset, else None (the image rule)."""
+    if not wanted or not all(k in meta.features for k in wanted):
+        return None
+    if any(meta.features[k]["dtype"] in ("image", "video") for k in wanted):
+        return None
+    return list(wanted)
 
 
 def load_reference_images(paths: list[str], keys: list[str]) -> Tensor:
@@ -93,6 +136,8 @@ class ScoredFrames:
     labels: np.ndarray | None
     # Tactile keys, in sensor order.
     keys: list[str] = field(default_factory=list)
+    # Their form: "image", "taxels", "markers" or "vector".
+    form: str = "image"
 
 
 def score_dataset(
@@ -112,18 +157,30 @@ def score_dataset(
 
     cfg.validate()
     ds = LeRobotDataset(repo_id, root=root)
-    keys = dataset_tactile_keys(ds.meta, tactile_keys, "the dataset", "tactile_keys")
-    fixed = load_reference_images(reference_images, keys) if reference_images else None
+    keys = float_tactile_keys(ds.meta, tactile_keys) or dataset_tactile_keys(
+        ds.meta, tactile_keys, "the dataset", "tactile_keys"
+    )
+    form = sensor_form(ds.meta, keys, cfg)
+    two_d = {k: form == "taxels" and len(ds.meta.features[k]["shape"]) == 2 for k in keys}
+    fixed = None
+    if reference_images and form == "image":
+        fixed = load_reference_images(reference_images, keys).float().div(255.0)
+    elif reference_images:
+        if len(reference_images) != len(keys):
+            raise ValueError(
+                f"`reference_images` must list one .npy per tactile key {keys}, got {reference_images}."
+            )
+        fixed = torch.stack([load_reference_image(p, form) for p in reference_images])
     has_labels = label_key is not None and label_key in ds.meta.features
     loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=num_workers)
     scores, episodes, labels, indices = [], [], [], []
     first: dict[int, Tensor] = {}
     for batch in tqdm(loader, desc=f"scoring {repo_id}", unit="batch", disable=not progress):
-        frames = torch.stack([batch[k] for k in keys], dim=1)  # (B, S, C, H, W) float in [0, 1]
+        # (B, S, C, H, W): images float in [0, 1]; float arrays raw, laid out as frames.
+        frames = torch.stack([tactile_frame_layout(batch[k].float(), form, two_d[k]) for k in keys], dim=1)
         ep = batch["episode_index"].reshape(-1)
         if fixed is not None:
-            ref = fixed.unsqueeze(0).float().div(255.0)
-            ref = ref.expand(frames.shape[0], *ref.shape[1:])
+            ref = fixed.unsqueeze(0).expand(frames.shape[0], *fixed.shape)
         else:
             # Batches are in dataset order, so each episode's first frame comes before its other frames.
             fi = batch["frame_index"].reshape(-1)
@@ -133,7 +190,7 @@ def score_dataset(
             if missing:
                 raise ValueError(f"episodes {missing} have no frame_index 0: cannot take their first frame.")
             ref = torch.stack([first[int(e)] for e in ep.tolist()])
-        scores.append(contact_score(frames, ref, cfg))
+        scores.append(contact_score(frames, ref, cfg, form))
         episodes.append(ep)
         indices.append(batch["index"].reshape(-1))
         if has_labels:
@@ -148,6 +205,7 @@ def score_dataset(
         episode=torch.cat(episodes).numpy(),
         labels=torch.cat(labels).numpy() if has_labels else None,
         keys=keys,
+        form=form,
     )
 
 

@@ -26,7 +26,7 @@ from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.input_checks import InputSpec, camera_rules, check_inputs, input_specs
 from lerobot_caat.core.reference import load_reference_image
 from lerobot_caat.core.tactile_images import (
-    batch_taxel_frame,
+    batch_tactile_frame,
     check_tactile_frame,
     prepare_tactile,
     tactile_value_range,
@@ -41,8 +41,9 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
     """Checks and prepares tactile observations for a CAAT policy.
 
     - every tactile key must be present, (..., C, H, W) with ``channels`` channels, uint8 or float, and finite;
-      taxel arrays (``value_range`` set) may come unbatched (a batch dim is added) and, for ``keys_2d``, as
-      (..., H, W) (a channel dim of 1 is added);
+      float arrays (``value_range`` set) may come unbatched (a batch dim is added) and are laid out as frames
+      first (``form``: (H, W) taxels of ``keys_2d`` get a channel dim, marker sets (N, C) become (C, 1, N),
+      vectors (D,) become (D, 1, 1); :func:`~lerobot_caat.core.tactile_images.tactile_frame_layout`);
     - the policy's other inputs (``input_features``: cameras, state) must be present tensors of a float dtype
       with the expected trailing dims and one batch size (checked before LeRobot's normaliser, which would
       broadcast a wrong state length or channel count or fail anonymously, and which adopts an input's
@@ -57,14 +58,18 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
     tactile_keys: list[str] = field(default_factory=list)
     # Channel count every tactile frame must have.
     channels: int = 3
-    # (height, width) after resizing.
+    # (height, width) after resizing (marker sets and vectors: their own (1, N) / (1, 1), never resized).
     image_size: tuple[int, int] = (64, 64)
     # "symmetric" ([0,1] -> [-1,1]) or "none".
     normalization: str = "symmetric"
-    # Taxel sensors: (lo, hi) raw range mapped to [0, 1] before `normalization`. None: image sensors.
-    value_range: tuple[float, float] | None = None
+    # Float sensors: (lo, hi) raw range, or one pair per channel, mapped to [0, 1] before `normalization`.
+    # None: image sensors.
+    value_range: tuple[float, ...] | None = None
     # Taxel keys recorded as (H, W): their frames (and reference-key frames) get a channel dim of 1.
     keys_2d: list[str] = field(default_factory=list)
+    # Sensor form ("image", "taxels", "markers", "vector"); None (steps saved before forms): "taxels" when
+    # `value_range` is set, else "image".
+    form: str | None = None
     # "first_frame", "key" or "image".
     reference_mode: str = "first_frame"
     # reference_mode="key": recorded reference key per tactile key.
@@ -83,9 +88,13 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
         if self.value_range is not None:
             self.value_range = tuple(float(v) for v in self.value_range)
         self.keys_2d = list(self.keys_2d or [])
+        if self.form is None:
+            self.form = "taxels" if self.value_range is not None else "image"
         if self.reference_mode == "image" and self.reference_images:
             try:
-                self._reference_frames = torch.stack([load_reference_image(p) for p in self.reference_images])
+                self._reference_frames = torch.stack(
+                    [load_reference_image(p, self.form) for p in self.reference_images]
+                )
             except FileNotFoundError:
                 self._reference_frames = None  # restored by load_state_dict when loading a checkpoint
             except RuntimeError as e:
@@ -104,8 +113,8 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
     def _prepare(self, frame: Tensor) -> Tensor:
         return prepare_tactile(frame, self.image_size, self.normalization, self.value_range)
 
-    def _taxel_frames(self, observation: dict[str, Any]) -> dict[str, Any]:
-        """Raw taxel frames (and reference-key frames) as (B, ..., C, H, W) (see :func:`batch_taxel_frame`)."""
+    def _float_frames(self, observation: dict[str, Any]) -> dict[str, Any]:
+        """Raw float arrays (and reference-key ones) as (B, ..., C, H, W) frames (:func:`batch_tactile_frame`)."""
         if self.value_range is None:
             return observation
         keys = list(self.tactile_keys)
@@ -113,7 +122,7 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
         for key, ref in zip(keys, refs or [None] * len(keys), strict=True):
             for k in (key, ref):
                 if k is not None and isinstance(observation.get(k), Tensor):
-                    observation[k] = batch_taxel_frame(observation[k], key in self.keys_2d)
+                    observation[k] = batch_tactile_frame(observation[k], self.form, key in self.keys_2d)
         return observation
 
     def _input_specs(self) -> list[InputSpec]:
@@ -141,7 +150,7 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
                     f"tactile key {key!r} is missing from the observation (expected {len(self.tactile_keys)} "
                     f"tactile sensors {self.tactile_keys}); observation has {present}."
                 )
-        observation = self._taxel_frames(observation)
+        observation = self._float_frames(observation)
         specs = self._input_specs()
         # Structure only (no value reads for cameras/state: this step also runs on every training batch;
         # the policy checks values at inference). Any number of leading dims (training batches carry history).
@@ -186,6 +195,7 @@ class CAATTactileProcessorStep(ObservationProcessorStep):
             "normalization": self.normalization,
             "value_range": list(self.value_range) if self.value_range is not None else None,
             "keys_2d": list(self.keys_2d),
+            "form": self.form,
             "reference_mode": self.reference_mode,
             "reference_keys": self.reference_keys,
             "reference_images": self.reference_images,
@@ -218,10 +228,11 @@ def make_tactile_processor_step(config) -> CAATTactileProcessorStep:
     return CAATTactileProcessorStep(
         tactile_keys=config.tactile_sensor_keys,
         channels=config.tactile_channels,
-        image_size=tuple(config.tactile_image_size),
+        image_size=tuple(config.tactile_frame_size),
         normalization=config.tactile_normalization,
         value_range=tactile_value_range(config),
         keys_2d=[k for k in config.tactile_keys_2d if k in config.tactile_sensor_keys],
+        form=config.tactile_form,
         reference_mode=config.reference_mode,
         reference_keys=list(config.reference_keys) if config.reference_keys else None,
         reference_images=list(config.reference_images) if config.reference_images else None,

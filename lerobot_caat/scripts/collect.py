@@ -118,7 +118,7 @@ def expert_seed(seed: int, index: int) -> int:
     return (seed * 1_000_003 + index * 7919 + 12345) % (2**31)
 
 
-def _touch_keys(tactile_format: str) -> tuple[str, ...]:
+def touch_array_names(tactile_format: str) -> tuple[str, ...]:
     """The per-sensor touch arrays of a collection: tactile images, or taxel arrays and pad wrenches."""
     return TACTILE_SENSORS if tactile_format == "rgb" else (*TACTILE_SENSORS, *WRENCH_SENSORS)
 
@@ -130,7 +130,7 @@ def run_expert_episode(env, env_seed: int, exp_seed: int, max_steps: int, touch_
     obs, info = env.reset(seed=env_seed)
     expert = env.task_spec.make_expert(exp_seed, touch_blind=touch_blind)
     fmt = getattr(env, "tactile_format", "rgb")
-    touch = _touch_keys(fmt)
+    touch = touch_array_names(fmt)
     frames: dict[str, list] = {k: [] for k in (*CAMERAS, *touch, "state", "action", "contact")}
     success = False
     for _ in range(max_steps):
@@ -244,7 +244,7 @@ def save_tactile_references(root: Path, env_cfg: CaatTactileEnvConfig) -> dict[s
     if env_cfg.tactile_format != "rgb":
         feats = dataset_features(env_cfg, video=False)
         paths = {}
-        for s in _touch_keys(env_cfg.tactile_format):
+        for s in touch_array_names(env_cfg.tactile_format):
             paths[s] = out_dir / f"{s}.npy"
             np.save(paths[s], np.zeros(feats[_dataset_key(s, env_cfg.tactile_format)]["shape"], np.float32))
         return paths
@@ -279,7 +279,7 @@ def build_dataset(cfg: CollectConfig, root: Path, staged: list[Path]) -> Any:
             arrays = {k: z[k] for k in z.files if k != "meta"}
         for t in range(len(arrays["action"])):
             frame = {f"observation.images.{k}": arrays[k][t] for k in CAMERAS}
-            for k in _touch_keys(cfg.env.tactile_format):
+            for k in touch_array_names(cfg.env.tactile_format):
                 frame[_dataset_key(k, cfg.env.tactile_format)] = arrays[k][t]
             frame["observation.state"] = arrays["state"][t].astype(np.float32)
             frame["action"] = arrays["action"][t].astype(np.float32)

@@ -1,4 +1,5 @@
-"""Derive per-sensor contact labels from tactile images and write them into a NEW LeRobot dataset.
+"""Derive per-sensor contact labels from tactile images (or float tactile arrays) and write them into a NEW
+LeRobot dataset.
 
 Example::
 
@@ -12,6 +13,10 @@ tactile transform (:mod:`lerobot_caat.datasets.contact_labels`); ``observation.c
 true labels are known (``benchmarks/choose_contact_threshold.py``, ``docs/contact_labels.md``). The new
 dataset is the source copied byte for byte except for the label column and its statistics; the source is
 only read. ``--evaluate_against=<key>`` reports the agreement with labels the source already has.
+
+Float sensors (taxel arrays, marker sets, force / wrench vectors) are named in ``--tactile_keys`` with the
+policy's ``--tactile_value_range``; references are then the first frame or ``.npy`` files, and the default
+threshold is the one chosen for that form on the suite's taxel-form collection.
 """
 
 import json
@@ -35,6 +40,9 @@ logger = logging.getLogger(__name__)
 # widest gap between out-of-contact and in-contact scores on episodes 0-99 of the collected demos (0.1256),
 # rounded: contact when more than 1/8 of the gel changed.
 DEFAULT_THRESHOLD = 0.125
+# The defaults of the float forms, chosen the same way on the suite's taxel-form collection (docs/contact_labels.md,
+# "Float sensors"); a form without one needs `--threshold`.
+FLOAT_THRESHOLDS: dict[str, float] = {}
 
 
 @dataclass
@@ -60,13 +68,14 @@ class LabelContactConfig(ContactScoreConfig):
     dataset: DatasetRef = field(default_factory=DatasetRef)
     # The new dataset written (must differ from `dataset`).
     output: DatasetRef = field(default_factory=DatasetRef)
-    # Tactile keys, in sensor order. None: every visual key whose name contains "tactile".
+    # Tactile keys, in sensor order: images, or float arrays of one form (taxels, markers, vectors; with
+    # `tactile_value_range`). None: every visual key whose name contains "tactile".
     tactile_keys: list[str] | None = None
-    # One no-contact image per tactile key. None: each episode's first frame (wrong for tasks that start in
-    # contact: give the images then, e.g. `<root>/meta/tactile_reference/<sensor>.png`).
+    # One no-contact image (.npy for float sensors) per tactile key. None: each episode's first frame (wrong
+    # for tasks that start in contact: give the images then, e.g. `<root>/meta/tactile_reference/<sensor>.png`).
     reference_images: list[str] | None = None
-    # Contact when the score exceeds this.
-    threshold: float = DEFAULT_THRESHOLD
+    # Contact when the score exceeds this. None: the default of the sensors' form (images: 0.125).
+    threshold: float | None = None
     # The label key written (added, or replaced if the source has it).
     label_key: str = "observation.contact"
     # An existing label key of the source to report agreement with (accuracy, precision, recall).
@@ -80,8 +89,20 @@ class LabelContactConfig(ContactScoreConfig):
 
     def __post_init__(self) -> None:
         self.validate()
-        if self.threshold < 0:
+        if self.threshold is not None and self.threshold < 0:
             raise ValueError(f"`--threshold={self.threshold}` must be >= 0.")
+
+
+def default_threshold(form: str) -> float:
+    """The command's threshold for sensors of ``form`` when `--threshold` is not given."""
+    if form == "image":
+        return DEFAULT_THRESHOLD
+    if form not in FLOAT_THRESHOLDS:
+        raise ValueError(
+            f"no default `--threshold` for float {form} sensors (none was chosen on the suite): pass one, and "
+            "check it with `--evaluate_against` on a labelled subset."
+        )
+    return FLOAT_THRESHOLDS[form]
 
 
 def label_contact(cfg: LabelContactConfig) -> tuple[Path, dict]:
@@ -120,12 +141,14 @@ def label_contact(cfg: LabelContactConfig) -> tuple[Path, dict]:
         batch_size=cfg.batch_size,
         num_workers=cfg.num_workers,
     )
-    labels = (scored.scores > cfg.threshold).astype(np.float32)
+    threshold = cfg.threshold if cfg.threshold is not None else default_threshold(scored.form)
+    labels = (scored.scores > threshold).astype(np.float32)
     # "observation.images.tactile_left" -> "left": the names the suite's collector gives the label.
     names = [k.rsplit(".", 1)[-1].removeprefix("tactile_") for k in scored.keys]
     report: dict = {
         "source": {"repo_id": cfg.dataset.repo_id, "root": str(src)},
-        "settings": asdict(cfg),
+        "settings": {**asdict(cfg), "threshold": threshold},
+        "form": scored.form,
         "contact_rate": {k: float(labels[:, i].mean()) for i, k in enumerate(scored.keys)},
         "episodes_starting_in_contact": int(
             sum(labels[np.nonzero(scored.episode == e)[0][0]].any() for e in np.unique(scored.episode))
@@ -137,7 +160,7 @@ def label_contact(cfg: LabelContactConfig) -> tuple[Path, dict]:
             **compare_labels(labels, scored.labels, scored.keys),
         }
     write_labelled_dataset(src, dst, cfg.label_key, labels, names, report)
-    print(f"Wrote {dst} ({len(labels)} frames): {cfg.label_key} = score > {cfg.threshold:g}.")
+    print(f"Wrote {dst} ({len(labels)} frames): {cfg.label_key} = score > {threshold:g}.")
     print("contact rate: " + ", ".join(f"{k} {v:.3f}" for k, v in report["contact_rate"].items()))
     if "agreement" in report:
         for name, m in report["agreement"].items():

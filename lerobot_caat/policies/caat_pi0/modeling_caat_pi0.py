@@ -581,7 +581,7 @@ class CAATPI0Policy(CAATPolicyMixin, PI0Policy):
 
     # --- inputs -------------------------------------------------------------------------------
     def adapt_tactile_inputs(self, inputs: TactileInputs) -> TactileInputs:
-        size = tuple(self.config.tactile_image_size)
+        size = tuple(self.config.tactile_frame_size)
         if tuple(inputs.tactile.shape[-2:]) != size:
             raise ValueError(
                 f"tactile frames are {tuple(inputs.tactile.shape[-2:])}, but caat_pi0 expects {size}: they did "
