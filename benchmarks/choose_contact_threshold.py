@@ -12,6 +12,15 @@ suite threshold: the one found on the training episodes of all datasets together
 that fits it (`image` for a task whose demos start in contact, else `first_frame`). The command's default
 (`DEFAULT_THRESHOLD` in `lerobot_caat/scripts/label_contact.py`) is the changed_fraction value, rounded.
 Prints Markdown tables (paste them into docs/contact_labels.md); `--json` also writes the numbers.
+
+Float sensors (a taxel-form collection, `--env.tactile_format=taxels`): name them and their range map, e.g.
+
+    python benchmarks/choose_contact_threshold.py --datasets outputs/bench/data/LiftBottle-v0_taxels_150ep_seed0 \
+        --tactile_keys observation.tactile.wrench_left observation.tactile.wrench_right \
+        --tactile_value_range -2 2 -2 6 0 10 -0.04 0.04 -0.01 0.01 -0.04 0.04
+
+(the `image` reference is then the collector's `meta/tactile_reference/<name>.npy`; the applied default is
+`FLOAT_THRESHOLDS[form]` where one was chosen, else the sweep's value).
 """
 
 from __future__ import annotations
@@ -32,9 +41,10 @@ from lerobot_caat.datasets.contact_labels import (
     binary_metrics,
     contact_score,
     load_reference_images,
+    score_dataset,
 )
 from lerobot_caat.pretrain.data import TactileDatasetsConfig, load_tactile_frames
-from lerobot_caat.scripts.label_contact import DEFAULT_THRESHOLD
+from lerobot_caat.scripts.label_contact import DEFAULT_THRESHOLD, FLOAT_THRESHOLDS
 
 TRAIN_EPISODES, HELD_OUT = range(0, 100), range(100, 150)
 
@@ -58,7 +68,11 @@ def main() -> None:
     ap.add_argument("--score", default=ContactScoreConfig.score, help="the score the default is chosen for")
     ap.add_argument("--pixel_epsilon", type=float, default=ContactScoreConfig.pixel_epsilon)
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    ap.add_argument("--tactile_keys", nargs="+", default=None, help="float sensors: their dataset keys")
+    ap.add_argument("--tactile_value_range", nargs="+", type=float, default=None, help="their range map")
     args = ap.parse_args()
+    if args.tactile_keys:
+        return float_main(args)
     t0 = time.perf_counter()
     # (task, score, reference) -> train/held-out scores and truths; which reference fits each task.
     runs: dict[tuple[str, str, str], dict] = {}
@@ -146,6 +160,71 @@ def main() -> None:
     if args.json:
         args.json.write_text(
             json.dumps({"suite_thresholds": defaults, "results": results, "machine": stamp}, indent=2)
+        )
+
+
+def float_main(args: argparse.Namespace) -> None:
+    """The sweep for float sensors of one form, scored by ``score_dataset`` (the command's own path)."""
+    t0 = time.perf_counter()
+    runs, forms = {}, set()
+    for root in map(Path, args.datasets):
+        task = root.name.split("_")[0]
+        npy = [
+            str(root / "meta" / "tactile_reference" / f"{k.rsplit('.', 1)[-1]}.npy")
+            for k in args.tactile_keys
+        ]
+        for score in ("changed_fraction", "mean_abs"):
+            cfg = ContactScoreConfig(
+                score=score, pixel_epsilon=args.pixel_epsilon, tactile_value_range=args.tactile_value_range
+            )
+            for ref_name, refs in (("first_frame", None), ("image", npy)):
+                scored = score_dataset(
+                    f"local/{root.name}",
+                    root,
+                    cfg,
+                    args.tactile_keys,
+                    refs,
+                    "observation.contact",
+                    progress=False,
+                )
+                forms.add(scored.form)
+                truth = scored.labels > 0.5
+                train, held = np.isin(scored.episode, TRAIN_EPISODES), np.isin(scored.episode, HELD_OUT)
+                s = scored.scores
+                runs[(task, score, ref_name)] = (
+                    s[train],
+                    truth[train],
+                    s[held],
+                    truth[held],
+                    float(truth.mean()),
+                )
+    (form,) = forms
+    print(
+        f"\n{platform.node()}, {datetime.date.today()}, {time.perf_counter() - t0:.0f} s; {form} {args.tactile_keys}"
+    )
+    print(
+        "| task (contact rate) | score | reference | threshold (eps 0-99) | acc | prec | recall | applied | acc | prec | recall | no-contact max / contact min |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    results = {}
+    for (task, score, ref_name), (s_tr, t_tr, s_h, t_h, rate) in runs.items():
+        thr, _ = best_threshold(s_tr, t_tr)
+        applied = FLOAT_THRESHOLDS.get(form, thr) if score == "changed_fraction" else thr
+        own, at_applied = binary_metrics(s_h > thr, t_h), binary_metrics(s_h > applied, t_h)
+        gap = f"{s_h[~t_h].max():.4f} / {s_h[t_h].min():.4f}" if (~t_h).any() and t_h.any() else "n/a"
+        print(
+            f"| {task} ({rate:.2f}) | {score} | {ref_name} | {thr:.4g} | {_fmt(own)} | {applied:.4g} "
+            f"| {_fmt(at_applied)} | {gap} |"
+        )
+        results[f"{task}/{score}/{ref_name}"] = {
+            "threshold": thr,
+            "own": own,
+            "applied": applied,
+            "at_applied": at_applied,
+        }
+    if args.json:
+        args.json.write_text(
+            json.dumps({"form": form, "keys": args.tactile_keys, "results": results}, indent=2)
         )
 
 

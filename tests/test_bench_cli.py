@@ -150,6 +150,9 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
     results = tmp_path / "results" / "tiny"
     md = (results / "results.md").read_text()
     assert "CAAT (numerical) + DTM" in md and "Camera + state (no touch)" in md and "frozen" in md
+    # One collector run for the task: the other cell finds the finished collection in-process.
+    logs = [(tmp_path / "work" / "train" / "tiny" / f"{f.stem}.log").read_text() for f in files]
+    assert sum("lerobot-caat-collect --env.task" in log for log in logs) == 1
     collection = json.loads((results / "collections" / "LiftBottle-v0_3ep_seed0.json").read_text())
     assert collection["episodes"] == 3 and collection["seconds"] > 0
     assert "training samples/s" in md and "LiftBottle-v0_3ep_seed0" in md

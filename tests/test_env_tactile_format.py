@@ -209,7 +209,7 @@ def test_collect_console_script_records_the_taxel_form(tmp_path):
     )
     rgb_cfg.num_episodes = 2
     with pytest.raises(FileExistsError, match=r"env\.tactile_format was 'taxels', now 'rgb'"):
-        C._existing_dataset_is_complete(rgb_cfg, root)
+        C.existing_dataset_is_complete(rgb_cfg, root)
     # The RGB form keeps its features and its record (no tactile_format key: older collections still match).
     assert "tactile_format" not in C._collection_record(rgb_cfg)["env"]
     rgb_feats = C.dataset_features(rgb_env, video=False)

@@ -136,11 +136,35 @@ class GridRunner:
         return self.work / "train" / self.grid.name / cell.cell_id
 
     # ------------------------------------------------------------------ stages
+    def collection_is_complete(self, task: str) -> bool:
+        """True when the task's collection exists with this grid's settings, by the collector's own rule (which
+        refuses a different dataset at that root): then no collector process is started for the cell."""
+        from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
+        from lerobot_caat.scripts.collect import (
+            CollectConfig,
+            CollectDatasetConfig,
+            existing_dataset_is_complete,
+        )
+
+        c = self.grid.collect
+        cfg = CollectConfig(
+            env=CaatTactileEnvConfig(task=task, **self.grid.env),
+            dataset=CollectDatasetConfig(
+                repo_id=self.dataset_repo_id(task), root=str(self.dataset_root(task))
+            ),
+            num_episodes=c.num_episodes,
+            seed=c.seed,
+            max_attempts=c.max_attempts,
+        )
+        return existing_dataset_is_complete(cfg, self.dataset_root(task))
+
     def collect(self, task: str, log: Path) -> float:
         """Collect the task's demos (a finished collection with the same settings is reused)."""
         start = time.perf_counter()
         c = self.grid.collect
         root = self.dataset_root(task)
+        if self.collection_is_complete(task):
+            return time.perf_counter() - start
         existed = (root / "meta" / "caat_collect.json").exists()
         cmd = [
             _bin("lerobot-caat-collect"),

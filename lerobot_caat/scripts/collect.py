@@ -416,7 +416,7 @@ class _AttemptLedger:
         return sorted(i for i, ok in self.done.items() if ok)[: self.cfg.num_episodes]
 
 
-def _existing_dataset_is_complete(cfg: CollectConfig, root: Path) -> bool:
+def existing_dataset_is_complete(cfg: CollectConfig, root: Path) -> bool:
     """True when ``root`` already holds this collection; refuses a different dataset at ``root``."""
     staging_exists = Path(str(root) + ".staging").exists()
     if not (root.exists() and (root / "meta" / "info.json").exists() and not staging_exists):
@@ -477,7 +477,7 @@ def collect(cfg: CollectConfig) -> Path:
     from lerobot.utils.constants import HF_LEROBOT_HOME
 
     root = Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
-    if _existing_dataset_is_complete(cfg, root):
+    if existing_dataset_is_complete(cfg, root):
         return root
     staging = _prepare_staging(cfg, root)
     ledger = _AttemptLedger(cfg, staging, _scan_staging(staging))
