@@ -20,7 +20,7 @@ Float sensors (a taxel-form collection, `--env.tactile_format=taxels`): name the
         --tactile_value_range -2 2 -2 6 0 10 -0.04 0.04 -0.01 0.01 -0.04 0.04
 
 (the `image` reference is then the collector's `meta/tactile_reference/<name>.npy`; the applied default is
-`FLOAT_THRESHOLDS[form]` where one was chosen, else the sweep's value).
+`DEFAULT_THRESHOLDS[(form, score)]` where one was chosen, else the sweep's value).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from lerobot_caat.datasets.contact_labels import (
     score_dataset,
 )
 from lerobot_caat.pretrain.data import TactileDatasetsConfig, load_tactile_frames
-from lerobot_caat.scripts.label_contact import DEFAULT_THRESHOLD, FLOAT_THRESHOLDS
+from lerobot_caat.scripts.label_contact import DEFAULT_THRESHOLD, DEFAULT_THRESHOLDS
 
 TRAIN_EPISODES, HELD_OUT = range(0, 100), range(100, 150)
 
@@ -65,7 +65,6 @@ def _fmt(m: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--datasets", nargs="+", required=True, help="roots of lerobot-caat-collect datasets")
-    ap.add_argument("--score", default=ContactScoreConfig.score, help="the score the default is chosen for")
     ap.add_argument("--pixel_epsilon", type=float, default=ContactScoreConfig.pixel_epsilon)
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     ap.add_argument("--tactile_keys", nargs="+", default=None, help="float sensors: their dataset keys")
@@ -209,7 +208,7 @@ def float_main(args: argparse.Namespace) -> None:
     results = {}
     for (task, score, ref_name), (s_tr, t_tr, s_h, t_h, rate) in runs.items():
         thr, _ = best_threshold(s_tr, t_tr)
-        applied = FLOAT_THRESHOLDS.get(form, thr) if score == "changed_fraction" else thr
+        applied = DEFAULT_THRESHOLDS.get((form, score), thr)
         own, at_applied = binary_metrics(s_h > thr, t_h), binary_metrics(s_h > applied, t_h)
         gap = f"{s_h[~t_h].max():.4f} / {s_h[t_h].min():.4f}" if (~t_h).any() and t_h.any() else "n/a"
         print(

@@ -95,9 +95,10 @@ def test_train_two_steps_on_labelled_dataset(labelled, tmp_path):
     assert (ckpt / "model.safetensors").is_file()
 
 
-@pytest.mark.parametrize(("form", "threshold"), [("vector", 0.5), ("markers", 0.2)])
+@pytest.mark.parametrize(("form", "threshold"), [("vector", None), ("markers", 0.2)])
 def test_float_sensors_are_labelled_in_fractions_of_their_value_range(tmp_path, form, threshold):
-    """Wrenches (one score per sensor: 0 or 1) and marker sets (3 of 9 markers pushed in contact)."""
+    """Wrenches (mean |w - w_ref| in fractions of the range, the suite's default threshold) and marker sets
+    (changed fraction: 3 of 9 markers pushed in contact)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from test_tactile_points import KEYS, RANGES, write_point_dataset
 
@@ -115,6 +116,7 @@ def test_float_sensors_are_labelled_in_fractions_of_their_value_range(tmp_path, 
     )
     out, report = label_contact(cfg)
     assert report["form"] == form
+    assert report["settings"]["score"] == ("mean_abs" if form == "vector" else "changed_fraction")
     assert report["agreement"]["any sensor"]["accuracy"] == 1.0
     assert all(report["agreement"][k]["accuracy"] == 1.0 for k in KEYS[form])
     ds = LeRobotDataset(cfg.output.repo_id, root=out)
@@ -135,5 +137,5 @@ def test_float_sensors_without_a_chosen_default_need_a_threshold(tmp_path):
         tactile_keys=KEYS["markers"],
         tactile_value_range=RANGES["markers"],
     )
-    with pytest.raises(ValueError, match=r"no default `--threshold` for float markers"):
+    with pytest.raises(ValueError, match=r"no default `--threshold` for markers sensors with score=changed_fraction"):
         label_contact(cfg)

@@ -3,7 +3,7 @@
 Both are float STATE features named in ``tactile_keys``: laid out as (C, 1, N) / (D, 1, 1) frames, never
 resized, mapped by the fixed ``tactile_value_range`` (one pair or one per channel), encoded one token per
 marker / per vector, masked by the change rule (``tactile_change_threshold``), and fed to a pointwise
-contact detector, in all three backbones.
+contact detector, in all three backbones (the backbone test covers taxel arrays too).
 """
 
 from __future__ import annotations
@@ -39,10 +39,14 @@ from lerobot_caat.policies.caat_act.modeling_caat_act import CAATACTPolicy
 KEYS = {
     "markers": ["observation.tactile.markers_left", "observation.tactile.markers_right"],
     "vector": ["observation.tactile.wrench_left", "observation.tactile.wrench_right"],
+    "taxels": [
+        "observation.tactile.tactile_left",
+        "observation.tactile.tactile_right",
+    ],  # for the backbone test
 }
-SHAPES = {"markers": (9, 2), "vector": (6,)}
+SHAPES = {"markers": (9, 2), "vector": (6,), "taxels": (3, 8, 8)}
 # Marker displacement in mm (one range); a wrench's forces in N and torques in N m (one range per channel).
-RANGES = {"markers": [-2.0, 2.0], "vector": [-10.0, 10.0] * 3 + [-0.5, 0.5] * 3}
+RANGES = {"markers": [-2.0, 2.0], "vector": [-10.0, 10.0] * 3 + [-0.5, 0.5] * 3, "taxels": [0.0, 1.5]}
 OUTPUTS = {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
 TINY_SIZES = {"act": TINY_ACT, "diffusion": TINY_DIFFUSION}
 
@@ -51,7 +55,9 @@ def point_frame(rng: np.random.Generator, form: str, contact: bool) -> np.ndarra
     """A raw array: tiny noise out of contact; in contact three markers pushed ~1 mm, or a ~5 N / 0.2 N m press."""
     shape = SHAPES[form]
     frame = rng.normal(0.0, 0.002, shape).astype(np.float32)
-    if contact and form == "markers":
+    if contact and form == "taxels":
+        frame[:, 2:6, 2:6] += 1.0  # a 1 mm press on a 4x4 patch
+    elif contact and form == "markers":
         frame[2:5] += np.array([0.8, -1.1], dtype=np.float32)
     elif contact:
         frame += np.array([0.5, -0.3, 5.0, 0.02, -0.01, 0.2], dtype=np.float32)
@@ -302,8 +308,8 @@ def raw_observation(rng: np.random.Generator, form: str, contact: bool, lead: tu
 
 
 @pytest.mark.parametrize("backbone", ["act", "diffusion", "pi0"])
-@pytest.mark.parametrize("form", ["markers", "vector"])
-def test_every_backbone_trains_and_acts_on_points(tmp_path, tokenizer, backbone, form):
+@pytest.mark.parametrize("form", ["markers", "vector", "taxels"])
+def test_every_backbone_trains_and_acts_on_float_sensors(tmp_path, tokenizer, backbone, form):
     refs = zero_references(tmp_path, form)
     rng = np.random.default_rng(1)
     for fusion in ("concat", "gate", "caat"):

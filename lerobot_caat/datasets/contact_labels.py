@@ -40,8 +40,9 @@ class ContactScoreConfig:
     """How a (frame, reference) pair becomes a contact score."""
 
     # "changed_fraction": fraction of pixels whose channel-mean |T_t - T_ref| exceeds `pixel_epsilon`;
-    # "mean_abs": mean |T_t - T_ref| over pixels and channels.
-    score: str = "changed_fraction"
+    # "mean_abs": mean |T_t - T_ref| over pixels and channels. None: "mean_abs" for vectors (one element,
+    # whose changed fraction is only 0 or 1), else "changed_fraction".
+    score: str | None = None
     # Per-pixel change (in [0, 1] units, 0.06 ~ 15 of 255 levels) that counts as changed: above the suite's
     # sensor noise (std 2 levels) plus illumination drift (<= 4 levels), far below a contact (> 40 levels).
     pixel_epsilon: float = 0.06
@@ -53,10 +54,15 @@ class ContactScoreConfig:
     tactile_value_range: list[float] | None = None
 
     def validate(self) -> None:
-        if self.score not in SCORES:
+        if self.score is not None and self.score not in SCORES:
             raise ValueError(f"`score={self.score}` is not one of {SCORES}.")
         if not 0.0 < self.pixel_epsilon < 1.0:
             raise ValueError(f"`pixel_epsilon={self.pixel_epsilon}` must be in (0, 1) ([0, 1] pixel units).")
+
+
+def score_for(cfg: ContactScoreConfig, form: str) -> str:
+    """The score used for sensors of ``form``: ``cfg.score``, else the form's default."""
+    return cfg.score or ("mean_abs" if form == "vector" else "changed_fraction")
 
 
 def contact_score(frames: Tensor, reference: Tensor, cfg: ContactScoreConfig, form: str = "image") -> Tensor:
@@ -67,7 +73,7 @@ def contact_score(frames: Tensor, reference: Tensor, cfg: ContactScoreConfig, fo
     prepare = lambda x: prepare_tactile(x, size, "none", value_range)  # noqa: E731
     diff = (prepare(frames) - prepare(reference)).abs()
     per_pixel = diff.mean(dim=-3)
-    if cfg.score == "mean_abs":
+    if score_for(cfg, form) == "mean_abs":
         return per_pixel.mean(dim=(-2, -1))
     return (per_pixel > cfg.pixel_epsilon).float().mean(dim=(-2, -1))
 

@@ -31,6 +31,7 @@ from lerobot_caat.datasets.contact_labels import (
     ContactScoreConfig,
     compare_labels,
     score_dataset,
+    score_for,
     write_labelled_dataset,
 )
 
@@ -40,9 +41,13 @@ logger = logging.getLogger(__name__)
 # widest gap between out-of-contact and in-contact scores on episodes 0-99 of the collected demos (0.1256),
 # rounded: contact when more than 1/8 of the gel changed.
 DEFAULT_THRESHOLD = 0.125
-# The defaults of the float forms, chosen the same way on the suite's taxel-form collection (docs/contact_labels.md,
-# "Float sensors"); a form without one needs `--threshold`.
-FLOAT_THRESHOLDS: dict[str, float] = {}
+# (form, score) -> the default threshold, chosen the same way on the suite's collections (docs/contact_labels.md;
+# float sensors on the taxel-form collection, "Float sensors"). A pair without one needs `--threshold`.
+DEFAULT_THRESHOLDS: dict[tuple[str, str], float] = {
+    ("image", "changed_fraction"): DEFAULT_THRESHOLD,
+    # The pad wrenches, mean |w - w_ref| in fractions of the value range: the middle of the gap 0 / 0.0189.
+    ("vector", "mean_abs"): 0.008,
+}
 
 
 @dataclass
@@ -93,16 +98,15 @@ class LabelContactConfig(ContactScoreConfig):
             raise ValueError(f"`--threshold={self.threshold}` must be >= 0.")
 
 
-def default_threshold(form: str) -> float:
-    """The command's threshold for sensors of ``form`` when `--threshold` is not given."""
-    if form == "image":
-        return DEFAULT_THRESHOLD
-    if form not in FLOAT_THRESHOLDS:
+def default_threshold(form: str, score: str) -> float:
+    """The command's threshold for sensors of ``form`` scored by ``score`` when `--threshold` is not given."""
+    if (form, score) not in DEFAULT_THRESHOLDS:
         raise ValueError(
-            f"no default `--threshold` for float {form} sensors (none was chosen on the suite): pass one, and "
-            "check it with `--evaluate_against` on a labelled subset."
+            f"no default `--threshold` for {form} sensors with score={score} (none was chosen on the suite; "
+            f"defaults exist for {sorted(DEFAULT_THRESHOLDS)}): pass one, and check it with `--evaluate_against` "
+            "on a labelled subset."
         )
-    return FLOAT_THRESHOLDS[form]
+    return DEFAULT_THRESHOLDS[(form, score)]
 
 
 def label_contact(cfg: LabelContactConfig) -> tuple[Path, dict]:
@@ -141,13 +145,14 @@ def label_contact(cfg: LabelContactConfig) -> tuple[Path, dict]:
         batch_size=cfg.batch_size,
         num_workers=cfg.num_workers,
     )
-    threshold = cfg.threshold if cfg.threshold is not None else default_threshold(scored.form)
+    score = score_for(cfg, scored.form)
+    threshold = cfg.threshold if cfg.threshold is not None else default_threshold(scored.form, score)
     labels = (scored.scores > threshold).astype(np.float32)
     # "observation.images.tactile_left" -> "left": the names the suite's collector gives the label.
     names = [k.rsplit(".", 1)[-1].removeprefix("tactile_") for k in scored.keys]
     report: dict = {
         "source": {"repo_id": cfg.dataset.repo_id, "root": str(src)},
-        "settings": {**asdict(cfg), "threshold": threshold},
+        "settings": {**asdict(cfg), "score": score, "threshold": threshold},
         "form": scored.form,
         "contact_rate": {k: float(labels[:, i].mean()) for i, k in enumerate(scored.keys)},
         "episodes_starting_in_contact": int(
