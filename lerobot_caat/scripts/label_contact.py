@@ -45,6 +45,8 @@ DEFAULT_THRESHOLD = 0.125
 # float sensors on the taxel-form collection, "Float sensors"). A pair without one needs `--threshold`.
 DEFAULT_THRESHOLDS: dict[tuple[str, str], float] = {
     ("image", "changed_fraction"): DEFAULT_THRESHOLD,
+    # Taxel arrays: the same gap as the images (held-out no-contact max 0.0005, contact min 0.478; sweep 0.113).
+    ("taxels", "changed_fraction"): DEFAULT_THRESHOLD,
     # The pad wrenches, mean |w - w_ref| in fractions of the value range: the middle of the gap 0 / 0.0189.
     ("vector", "mean_abs"): 0.008,
 }
