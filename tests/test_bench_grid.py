@@ -172,3 +172,26 @@ def test_cli_flags_are_what_draccus_reads():
         "--policy.rho=0.8",
         '--policy.reference_images=["a.png","b.png"]',
     ]
+
+
+def test_paired_differences_use_only_the_training_seeds_both_methods_have(tmp_path):
+    """Committed cells: CAAT has seed 1000 only, concat seeds 1000 and 1001; the pair is CAAT 1000 vs concat 1000."""
+    import shutil
+    from pathlib import Path
+
+    from lerobot_caat.bench.report import CellResult, write_report
+
+    src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "pilot_paper_cpu" / "cells"
+    names = [
+        f"LiftBottle-v0__{m}__100demos__seed{s}.json"
+        for m, s in [("caat_numerical_dtm", 1000), ("concat_dtm", 1000), ("concat_dtm", 1001)]
+    ]
+    (tmp_path / "cells").mkdir()
+    for name in names:
+        shutil.copy(src / name, tmp_path / "cells" / name)
+    caat, concat = (CellResult(json.loads((src / n).read_text())).episode_scores() for n in names[:2])
+    expected = 100 * sum(caat[s] - concat[s] for s in caat) / len(caat)
+    report = write_report(tmp_path)
+    section = report.split("## Paired differences (same evaluation episodes")[1].split("##")[0]
+    row = next(line for line in section.splitlines() if "| CAAT (numerical) + DTM | Concat + DTM |" in line)
+    assert f"| 1000 | {expected:+.1f} |" in row and row.endswith("| 200 |")

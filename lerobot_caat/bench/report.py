@@ -323,10 +323,10 @@ def write_report(results: Path, figures: Path | None = None, compare_to: list[Pa
     # Paired differences against every other method of the same task and budget.
     lines += [
         "",
-        "## Paired differences (same evaluation episodes)",
+        "## Paired differences (same evaluation episodes, the training seeds both methods have)",
         "",
-        "| task | demos | method | minus | difference (points) | 95% interval | episodes |",
-        "|---|---:|---|---|---:|---|---:|",
+        "| task | demos | method | minus | training seeds | difference (points) | 95% interval | episodes |",
+        "|---|---:|---|---|---|---:|---|---:|",
     ]
     by_setting: dict[tuple[str, int], list[str]] = defaultdict(list)
     for task, demos, method in groups:
@@ -335,11 +335,18 @@ def write_report(results: Path, figures: Path | None = None, compare_to: list[Pa
         ordered = method_order(methods)
         for i, a in enumerate(ordered):
             for b in ordered[:i]:
-                sa, sb = _pooled_scores(groups[(task, demos, a)]), _pooled_scores(groups[(task, demos, b)])
+                # A method with a seed the other lacks would compare different training runs: pair common seeds.
+                cells_a, cells_b = groups[(task, demos, a)], groups[(task, demos, b)]
+                common = {c.data["cell"]["seed"] for c in cells_a} & {c.data["cell"]["seed"] for c in cells_b}
+                if not common:
+                    continue
+                sa = _pooled_scores([c for c in cells_a if c.data["cell"]["seed"] in common])
+                sb = _pooled_scores([c for c in cells_b if c.data["cell"]["seed"] in common])
                 seeds = sorted(set(sa) & set(sb))
                 mean, lo, hi = paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds])
                 lines.append(
-                    f"| {task} | {demos} | {METHODS[a][0]} | {METHODS[b][0]} | {100 * mean:+.1f} | "
+                    f"| {task} | {demos} | {METHODS[a][0]} | {METHODS[b][0]} | "
+                    f"{', '.join(map(str, sorted(common)))} | {100 * mean:+.1f} | "
                     f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(seeds)} |"
                 )
 
