@@ -30,6 +30,7 @@ from lerobot.policies.factory import make_pre_post_processors
 
 import lerobot_caat  # noqa: F401
 from lerobot_caat.cli_args import cli_flags
+from lerobot_caat.core.constants import reference_key
 from lerobot_caat.core.masking import changed_elements
 from lerobot_caat.core.reference import load_reference_image
 from lerobot_caat.core.tactile_images import batch_tactile_frame, prepare_tactile, tactile_frame_layout
@@ -214,6 +215,37 @@ def test_npy_references_load_in_the_sensor_layout(tmp_path, form):
     np.save(tmp_path / "bad.npy", np.zeros((2, 3, 4), dtype=np.float32))
     with pytest.raises(ValueError, match=r"bad.npy.*\(2, 3, 4\).*(marker set|vector)"):
         load_reference_image(tmp_path / "bad.npy", form)
+
+
+@pytest.mark.parametrize("form", ["markers", "vector"])
+def test_key_mode_references_are_laid_out_and_mapped_like_the_frames(form):
+    ref_keys = [f"{k}_reference" for k in KEYS[form]]
+    feats = {**features(form), **{k: PolicyFeature(FeatureType.STATE, SHAPES[form]) for k in ref_keys}}
+    cfg = CAATACTConfig(
+        input_features=feats,
+        output_features=dict(OUTPUTS),
+        **TINY_ACT,
+        **point_fields(form, reference_mode="key", reference_keys=ref_keys),
+    )
+    cfg.split_tactile_features()
+    assert not set(ref_keys) & set(cfg.input_features)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=stats_for(cfg))
+    rng = np.random.default_rng(0)
+    obs = {k: torch.from_numpy(point_frame(rng, form, True)) for k in KEYS[form]}
+    obs[ref_keys[0]] = obs[KEYS[form][0]].clone()  # the same reading: the prepared reference equals the frame
+    obs[ref_keys[1]] = torch.zeros(SHAPES[form])
+    obs[CAMERA_KEY], obs["observation.state"] = torch.rand(3, CAM_SIZE, CAM_SIZE), torch.zeros(STATE_DIM)
+    out = pre(obs)
+    left, right = (reference_key(k) for k in KEYS[form])
+    torch.testing.assert_close(out[left], out[KEYS[form][0]], atol=0, rtol=0)
+    zero = prepare_tactile(
+        batch_tactile_frame(torch.zeros(SHAPES[form]), form),
+        cfg.tactile_frame_size,
+        "symmetric",
+        tuple(RANGES[form]),
+    )
+    torch.testing.assert_close(out[right], zero, atol=0, rtol=0)
+    assert out[right].shape == (1, cfg.tactile_channels, *cfg.tactile_frame_size)
 
 
 # --------------------------------------------------------------------------------------------------
