@@ -193,7 +193,8 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
         ax.set_ylabel("success %")
         ax.set_ylim(0, 100)
         ax.legend(fontsize=8)
-        ax.set_title("Success with the tactile input ablated at evaluation (same episodes)")
+        # Wrapped: with one or two methods the figure is narrower than the one-line title.
+        ax.set_title("Success with the tactile input ablated\nat evaluation (same episodes)", fontsize=10)
         save(fig, "tactile_ablations.png")
 
     # Learning curve (cells evaluated at more than the ranked checkpoints).
