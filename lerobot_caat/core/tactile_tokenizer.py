@@ -11,7 +11,6 @@ import logging
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from lerobot_caat.core.checkpoint_loading import weights_come_from_checkpoint
@@ -19,7 +18,7 @@ from lerobot_caat.core.config import POINT_FORMS
 from lerobot_caat.core.contact_detector import ContactDetector, load_contact_detector
 from lerobot_caat.core.feature_cache import CachedFrames, FrameFeatureCache, frame_fingerprints, frame_keys
 from lerobot_caat.core.fusion import ContactScaling, ModalityGate
-from lerobot_caat.core.masking import changed_elements, dynamic_tactile_mask
+from lerobot_caat.core.masking import changed_elements, dynamic_tactile_mask, token_similarity
 from lerobot_caat.core.reference import ReferenceFeatureCache
 from lerobot_caat.core.tactile_encoder import TactileEncoder
 from lerobot_caat.core.token_packing import tactile_sequence
@@ -187,13 +186,13 @@ class CAATModule(nn.Module):
         config = self.config
         with torch.no_grad():  # the mask is boolean: no gradient flows through the similarities
             if config.tactile_masking and config.tactile_form in POINT_FORMS:
-                similarity = F.cosine_similarity(feats, reference_features.expand_as(feats), dim=-1)
+                similarity = token_similarity(feats, reference_features)
                 span = 2.0 if config.tactile_normalization == "symmetric" else 1.0
                 keep = changed_elements(tactile, reference, config.tactile_change_threshold, span)
             elif config.tactile_masking:
                 keep, similarity = dynamic_tactile_mask(feats, reference_features, config.mask_threshold)
             else:
-                similarity = F.cosine_similarity(feats, reference_features.expand_as(feats), dim=-1)
+                similarity = token_similarity(feats, reference_features)
                 keep = torch.ones_like(similarity, dtype=torch.bool)
             logits = self.contact_detector(tactile, reference) if with_detector else None
         return CachedFrames(features=feats, keep=keep, similarity=similarity, contact_logits=logits)
