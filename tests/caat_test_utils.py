@@ -129,17 +129,47 @@ def write_tactile_dataset(
     return root
 
 
-def run_cli(name: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    """Run a LeRobot console script from this venv; fail with its output if it fails."""
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.run(
-        [str(BIN / name), *args], capture_output=True, text=True, timeout=timeout, env=env, check=False
-    )
+CLI_ENV = {"HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "PYTHONUNBUFFERED": "1"}
+
+
+def _check(name: str, proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
     if proc.returncode != 0:
         raise AssertionError(
             f"{name} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-8000:]}"
         )
     return proc
+
+
+def run_cli(name: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    """Run a LeRobot console script from this venv; fail with its output if it fails."""
+    env = {**os.environ, **CLI_ENV}
+    proc = subprocess.run(
+        [str(BIN / name), *args], capture_output=True, text=True, timeout=timeout, env=env, check=False
+    )
+    return _check(name, proc)
+
+
+def run_clis_concurrently(
+    name: str, arg_lists: list[list[str]], timeout: int = 600
+) -> list[subprocess.CompletedProcess]:
+    """``run_cli(name, *args)`` for each argument list, all started at once (their interpreter start-ups, most
+    of a tiny run's time, overlap on the test machine's cores); fail with the output of the first that fails."""
+    env = {**os.environ, **CLI_ENV}
+    procs = [
+        subprocess.Popen(
+            [str(BIN / name), *a], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+        )
+        for a in arg_lists
+    ]
+    try:
+        done = []
+        for a, p in zip(arg_lists, procs, strict=True):
+            out, err = p.communicate(timeout=timeout)
+            done.append(subprocess.CompletedProcess([name, *a], p.returncode, out, err))
+    finally:
+        for p in procs:
+            p.kill()
+    return [_check(name, p) for p in done]
 
 
 def lerobot_train(
@@ -164,3 +194,30 @@ def lerobot_train(
         *args,
     )
     return out / "checkpoints" / f"{steps:06d}" / "pretrained_model", proc
+
+
+# A tiny LiftBottle-v0 in the real MuJoCo env (`--env.*` flags of `lerobot-eval`; the first six also size the
+# collector's frames).
+ENV_ARGS = [
+    "--env.type=caat_tactile",
+    "--env.task=LiftBottle-v0",
+    "--env.observation_height=32",
+    "--env.observation_width=32",
+    "--env.tactile_height=16",
+    "--env.tactile_width=16",
+    "--env.episode_length=15",
+]
+
+
+def collect_lift_demos(root: Path, repo_id: str = "local/lift_tiny", episodes: int = 2):
+    """Scripted LiftBottle-v0 demos at the small sizes of ``ENV_ARGS``, with the real collector."""
+    return run_cli(
+        "lerobot-caat-collect",
+        "--env.task=LiftBottle-v0",
+        f"--num_episodes={episodes}",
+        "--seed=0",
+        "--num_workers=1",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        *ENV_ARGS[2:6],
+    )

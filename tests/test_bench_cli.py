@@ -122,7 +122,11 @@ def _grid(tmp_path: Path) -> Path:
     return path
 
 
-def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
+def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
+    """The console script fills the grid; the later runs call its `main` in this process (same code, no second
+    interpreter start-up), except `lerobot-train`, which the harness always runs as a subprocess."""
+    from lerobot_caat.bench.run import main as bench
+
     grid = _grid(tmp_path)
     out = run_cli("lerobot-caat-bench", f"--config={grid}", "--launcher=debug", timeout=900)
     cells = tmp_path / "results" / "tiny" / "cells"
@@ -163,9 +167,10 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
 
     # A finished cell is never recomputed.
     mtimes = [f.stat().st_mtime_ns for f in files]
-    dry = run_cli("lerobot-caat-bench", f"--config={grid}", "--dry_run")
-    assert "2 of 2 cells done" in dry.stdout
-    run_cli("lerobot-caat-bench", f"--config={grid}")
+    capsys.readouterr()
+    bench([f"--config={grid}", "--dry_run"])
+    assert "2 of 2 cells done" in capsys.readouterr().out
+    bench([f"--config={grid}"])
     assert [f.stat().st_mtime_ns for f in files] == mtimes
 
     # An interrupted training run continues from its last checkpoint (lerobot-train --resume=true).
@@ -174,7 +179,7 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
     (train / "last").unlink()
     (train / "last").symlink_to("000002")
     files[1].unlink()
-    run_cli("lerobot-caat-bench", f"--config={grid}", "--only", "caat_numerical")
+    bench([f"--config={grid}", "--only", "caat_numerical"])
     resumed = json.loads(files[1].read_text())
     assert (train / "000004" / "pretrained_model" / "model.safetensors").exists()
     log = (tmp_path / "work" / "train" / "tiny" / f"{files[1].stem}.log").read_text()
@@ -183,7 +188,7 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
     assert caat["train_resumed"] is False
 
     # The learning curve: the other checkpoints are evaluated on the same seeds and appended.
-    run_cli("lerobot-caat-bench", f"--config={grid}", "--curve")
+    bench([f"--config={grid}", "--curve"])
     curved = json.loads(files[0].read_text())
     assert list(curved["checkpoints"]) == ["2", "4"] and curved["ranked_checkpoints"] == ["4"]
     assert curved["checkpoints"]["4"] == camera["checkpoints"]["4"]
@@ -203,7 +208,9 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path):
     for e in episodes:
         e["success"] = not e["success"]
     (other_cells / files[1].name).write_text(json.dumps(flipped))
-    report = run_cli("lerobot-caat-bench", f"--config={other_grid}", "--report").stdout
+    capsys.readouterr()
+    bench([f"--config={other_grid}", "--report"])
+    report = capsys.readouterr().out
     assert "Paired differences against grid `tiny`" in report
     section = report.split("Paired differences against grid `tiny`")[1]
     row = next(line for line in section.splitlines() if line.startswith("| LiftBottle-v0 | 2 | CAAT"))

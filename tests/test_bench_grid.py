@@ -195,3 +195,31 @@ def test_paired_differences_use_only_the_training_seeds_both_methods_have(tmp_pa
     section = report.split("## Paired differences (same evaluation episodes")[1].split("##")[0]
     row = next(line for line in section.splitlines() if "| CAAT (numerical) + DTM | Concat + DTM |" in line)
     assert f"| 1000 | {expected:+.1f} |" in row and row.endswith("| 200 |")
+
+
+def test_learning_curve_table_pools_seeds_per_step_with_wilson_intervals(tmp_path):
+    """Two synthetic curve cells (seeds 1 and 2, checkpoints 2 and 4, one ranked): exact pooled values."""
+    from lerobot_caat.bench.report import CellResult, curve_points, learning_curve_table
+
+    def cell(seed: int, wins: dict[str, int]) -> CellResult:
+        checkpoints = {
+            step: {"episodes": [{"seed": 100 + i, "success": i < k} for i in range(10)]}
+            for step, k in wins.items()
+        }
+        cell = {"task": "LiftBottle-v0", "demos": 2, "method": "concat_dtm", "seed": seed}
+        return CellResult({"cell": cell, "checkpoints": checkpoints, "ranked_checkpoints": ["4"]})
+
+    cells = [cell(1, {"2": 3, "4": 6}), cell(2, {"2": 5, "4": 8})]
+    assert curve_points(cells)[("LiftBottle-v0", 2, "concat_dtm")] == {
+        2: {1: (3, 10), 2: (5, 10)},
+        4: {1: (6, 10), 2: (8, 10)},
+    }
+    rows = [line for line in learning_curve_table(cells) if line.startswith("| LiftBottle-v0")]
+    lo, hi = wilson_interval(8, 20)
+    assert (
+        rows[0]
+        == f"| LiftBottle-v0 | 2 | Concat + DTM | 2 | 40.0 | [{100 * lo:.1f}, {100 * hi:.1f}] | 1: 30.0, 2: 50.0 |"
+    )
+    assert rows[1].startswith("| LiftBottle-v0 | 2 | Concat + DTM | 4 | 70.0 |") and len(rows) == 2
+    # A cell evaluated only at its ranked checkpoints is not a curve.
+    assert learning_curve_table([cell(3, {"4": 1})]) == []

@@ -123,7 +123,7 @@ def test_collect_resume_refuses_changed_settings(tmp_path):
 
 
 def test_console_script_rejects_bad_task(tmp_path):
-    """The CLI itself is exercised end to end in test_eval_env.py; here only its error path."""
+    """The CLI itself is exercised end to end in test_pretrain.py (the paper pipeline) and test_hub.py; here only its error path."""
     exe = BIN / "lerobot-caat-collect"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "lerobot_caat.scripts.collect"]
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}

@@ -12,9 +12,8 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from caat_test_utils import BIN, TACTILE_KEYS, TINY_ACT_ARGS
+from caat_test_utils import BIN, ENV_ARGS, TACTILE_KEYS, TINY_ACT_ARGS, collect_lift_demos
 from test_caat_act import make_policy
-from test_eval_env import ENV_ARGS, collect_lift_demos
 
 from lerobot_caat.core.model_card import CITATION
 

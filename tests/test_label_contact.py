@@ -137,5 +137,7 @@ def test_float_sensors_without_a_chosen_default_need_a_threshold(tmp_path):
         tactile_keys=KEYS["markers"],
         tactile_value_range=RANGES["markers"],
     )
-    with pytest.raises(ValueError, match=r"no default `--threshold` for markers sensors with score=changed_fraction"):
+    with pytest.raises(
+        ValueError, match=r"no default `--threshold` for markers sensors with score=changed_fraction"
+    ):
         label_contact(cfg)

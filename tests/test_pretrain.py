@@ -4,11 +4,12 @@ resumed after an interruption, loaded frozen by lerobot-train, and the paper pip
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 import torch
-from caat_test_utils import TACTILE_KEYS, TINY_ACT_ARGS, lerobot_train, run_cli
+from caat_test_utils import ENV_ARGS, TACTILE_KEYS, TINY_ACT_ARGS, collect_lift_demos, lerobot_train, run_cli
 from safetensors.torch import load_file
 
 from lerobot_caat.pretrain.data import TactileDatasetsConfig, load_tactile_frames
@@ -123,18 +124,28 @@ def test_mae_encoder_computes_what_the_policy_encoder_computes(tmp_path):
         TactileEncoder(wrong, 3)
 
 
-def test_pretrain_tactile_cli_writes_a_loadable_encoder_and_metrics(tactile_dataset, tmp_path):
-    encoder = _pretrain_tactile(tactile_dataset, tmp_path / "enc")
+@pytest.fixture(scope="module")
+def pretrained_encoder(tactile_dataset, tmp_path_factory) -> Path:
+    """The encoder folder of one tiny `lerobot-caat-pretrain-tactile` run, shared by this module's tests."""
+    return _pretrain_tactile(tactile_dataset, tmp_path_factory.mktemp("pretrain") / "enc")
+
+
+@pytest.fixture(scope="module")
+def pretrained_detector(tactile_dataset, tmp_path_factory) -> Path:
+    """The detector file of one tiny `lerobot-caat-pretrain-detector` run, shared by this module's tests."""
+    return _pretrain_detector(tactile_dataset, tmp_path_factory.mktemp("pretrain") / "det")
+
+
+def test_pretrain_tactile_cli_writes_a_loadable_encoder_and_metrics(pretrained_encoder):
+    encoder = pretrained_encoder
     config = json.loads((encoder / "config.json").read_text())
     assert config["architecture"] == "vit_tiny_patch16_224" and config["model_args"]["embed_dim"] == 32
     assert config["caat"]["tactile_image_size"] == [16, 16] and config["caat"]["objective"] == "mae"
-    metrics = json.loads((tmp_path / "enc" / "metrics.json").read_text())
+    metrics = json.loads((encoder.parent / "metrics.json").read_text())
     assert metrics["held_out_frames"] == 10 and metrics["frozen_tokens"]["tokens_per_sensor"] == 4
     for key in ("keep_ratio_no_contact", "keep_ratio_contact", "contact_probe_accuracy", "grip_probe_r2"):
         assert key in metrics["frozen_tokens"]
     assert metrics["reconstruction"]["mae_masked_mse"] > 0
-    with pytest.raises(AssertionError, match="already exists and `--resume` is false"):
-        _pretrain_tactile(tactile_dataset, tmp_path / "enc")
 
 
 def test_interrupted_pretraining_resumes_to_the_same_weights(tactile_dataset, tmp_path, monkeypatch):
@@ -155,6 +166,8 @@ def test_interrupted_pretraining_resumes_to_the_same_weights(tactile_dataset, tm
         )
 
     pretrain_tactile(config(tmp_path / "full"))
+    with pytest.raises(FileExistsError, match="already exists and `--resume` is false"):
+        pretrain_tactile(config(tmp_path / "full"))
     calls = {"n": 0}
     original = torch.optim.AdamW.step
 
@@ -178,10 +191,10 @@ def test_interrupted_pretraining_resumes_to_the_same_weights(tactile_dataset, tm
     assert full.keys() == cut.keys() and all(torch.equal(full[k], cut[k]) for k in full)
 
 
-def test_pretrain_detector_cli_and_its_settings_are_checked_by_the_policy(tactile_dataset, tmp_path):
+def test_pretrain_detector_cli_and_its_settings_are_checked_by_the_policy(pretrained_detector):
     from lerobot_caat.core.contact_detector import ContactDetector, load_contact_detector
 
-    detector = _pretrain_detector(tactile_dataset, tmp_path / "det")
+    detector = pretrained_detector
     record = json.loads(detector.with_suffix(".json").read_text())
     held_out = record["held_out"]
     assert held_out["held_out_frames"] == 10 and 0.0 <= held_out["accuracy"] <= 1.0
@@ -193,13 +206,24 @@ def test_pretrain_detector_cli_and_its_settings_are_checked_by_the_policy(tactil
 
 
 def test_detector_needs_contact_labels(tactile_dataset, tmp_path):
-    with pytest.raises(AssertionError, match="no contact label `observation.force`"):
-        _pretrain_detector(tactile_dataset, tmp_path / "det", "--dataset.contact_label_key=observation.force")
+    from lerobot_caat.scripts.pretrain_detector import PretrainDetectorConfig, pretrain_detector
+
+    repo_id, root = tactile_dataset
+    data = TactileDatasetsConfig([repo_id], [str(root)], contact_label_key="observation.force", num_workers=0)
+    config = PretrainDetectorConfig(
+        dataset=data, output_dir=str(tmp_path / "det"), tactile_image_size=(16, 16)
+    )
+    with pytest.raises(KeyError, match="no contact label `observation.force`"):
+        pretrain_detector(config)
 
 
-def test_lerobot_train_keeps_both_pretrained_parts_frozen(tactile_dataset, tmp_path):
-    encoder = _pretrain_tactile(tactile_dataset, tmp_path / "enc")
-    detector = _pretrain_detector(tactile_dataset, tmp_path / "det")
+def test_lerobot_train_keeps_both_pretrained_parts_frozen(
+    tactile_dataset, pretrained_encoder, pretrained_detector, tmp_path
+):
+    # Copies: the test moves them away below.
+    encoder = Path(shutil.copytree(pretrained_encoder, tmp_path / "enc" / "encoder"))
+    detector = Path(shutil.copy(pretrained_detector, tmp_path / pretrained_detector.name))
+    shutil.copy(pretrained_detector.with_suffix(".json"), detector.with_suffix(".json"))
     ckpt = _train(tactile_dataset, tmp_path / "train", *_frozen_args(encoder, detector))
     weights = load_file(str(ckpt / "model.safetensors"))
     vit = load_file(str(encoder / "model.safetensors"))
@@ -226,24 +250,11 @@ def test_lerobot_train_keeps_both_pretrained_parts_frozen(tactile_dataset, tmp_p
 
 def test_paper_pipeline_collect_pretrain_train_frozen_eval(tmp_path):
     """The documented sequence: collect demos -> pretrain encoder -> pretrain detector -> lerobot-train with both
-    frozen -> lerobot-eval in the MuJoCo task."""
-    env = [
-        "--env.observation_height=32",
-        "--env.observation_width=32",
-        "--env.tactile_height=16",
-        "--env.tactile_width=16",
-    ]
+    frozen -> lerobot-eval in the MuJoCo task (with its videos)."""
     data = tmp_path / "data"
-    run_cli(
-        "lerobot-caat-collect",
-        "--env.task=LiftBottle-v0",
-        "--num_episodes=3",
-        "--seed=0",
-        "--num_workers=1",
-        "--dataset.repo_id=local/lift_tiny",
-        f"--dataset.root={data}",
-        *env,
-    )
+    collected = collect_lift_demos(data, episodes=3)
+    assert "discarded" in collected.stdout
+    assert (data / "meta" / "tactile_reference" / "tactile_left.png").exists()
     dataset = ("local/lift_tiny", data)
     encoder = _pretrain_tactile(dataset, tmp_path / "enc")
     detector = _pretrain_detector(dataset, tmp_path / "det")
@@ -251,16 +262,16 @@ def test_paper_pipeline_collect_pretrain_train_frozen_eval(tmp_path):
     run_cli(
         "lerobot-eval",
         f"--policy.path={ckpt}",
-        "--env.type=caat_tactile",
-        "--env.task=LiftBottle-v0",
-        *env,
+        *ENV_ARGS[:-1],
         "--env.episode_length=10",
         "--eval.n_episodes=2",
         "--eval.batch_size=1",
         "--policy.device=cpu",
         f"--output_dir={tmp_path / 'eval'}",
     )
-    assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 2
+    overall = json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]
+    assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
+    assert list((tmp_path / "eval" / "videos").rglob("*.mp4"))
 
 
 def test_missing_pretrained_parts_name_the_command_that_makes_them(tmp_path):

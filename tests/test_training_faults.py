@@ -29,7 +29,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from caat_test_utils import BIN, TINY_ACT, TINY_CAAT, TINY_DIFFUSION, run_cli
+from caat_test_utils import BIN, TINY_ACT, TINY_CAAT, TINY_DIFFUSION, run_cli, run_clis_concurrently
 from safetensors.torch import load_file
 
 from lerobot_caat.cli_args import cli_flags
@@ -90,8 +90,14 @@ def test_sigkill_mid_run_then_resume_reaches_the_uninterrupted_parameters(tactil
         extra = ["--policy.dropout=0", "--policy.use_vae=false"]
         return [*_train_args("caat_act", tactile_dataset, out, steps, save_freq, batch_size=2), *extra]
 
-    full = run_cli("lerobot-train", *args(tmp_path / "full"))
-
+    # The uninterrupted run goes on beside the one that is killed (independent runs; their start-ups overlap).
+    full_run = subprocess.Popen(
+        [str(BIN / "lerobot-train"), *args(tmp_path / "full")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=ENV,
+    )
     killed = tmp_path / "killed"
     log_path = tmp_path / "killed.log"
     with log_path.open("w") as log:
@@ -113,6 +119,8 @@ def test_sigkill_mid_run_then_resume_reaches_the_uninterrupted_parameters(tactil
     final = killed / "checkpoints" / f"{steps:06d}"
     assert not final.exists(), "the run finished before the kill: the test did not interrupt anything"
     before_kill = log_path.read_text()
+    full_log, _ = full_run.communicate(timeout=300)
+    assert full_run.returncode == 0, full_log[-8000:]
 
     resumed = run_cli(
         "lerobot-train",
@@ -122,7 +130,7 @@ def test_sigkill_mid_run_then_resume_reaches_the_uninterrupted_parameters(tactil
     _assert_same_weights(_weights(killed, steps), _weights(tmp_path / "full", steps))
     # Same seed, same losses: the killed run logged exactly what the uninterrupted one did, step for step,
     # and so did the resumed one after the checkpoint it restarted from.
-    full_losses = _losses(full.stdout + full.stderr)
+    full_losses = _losses(full_log)
     assert len(full_losses) == steps
     for log in (before_kill, resumed.stdout + resumed.stderr):
         logged = _losses(log)
@@ -134,10 +142,9 @@ def test_same_seed_same_losses_and_weights(backbone, tactile_dataset, tokenizer,
     if backbone == "caat_pi0":
         pytest.importorskip("transformers")
     runs = [tmp_path / "a", tmp_path / "b"]
-    logs = [
-        run_cli("lerobot-train", *_train_args(backbone, tactile_dataset, out, 3, 3, tokenizer))
-        for out in runs
-    ]
+    logs = run_clis_concurrently(
+        "lerobot-train", [_train_args(backbone, tactile_dataset, out, 3, 3, tokenizer) for out in runs]
+    )
     losses = [_losses(p.stdout + p.stderr) for p in logs]
     assert sorted(losses[0]) == [1, 2, 3] and losses[0] == losses[1]
     _assert_same_weights(_weights(runs[0], 3), _weights(runs[1], 3))

@@ -15,7 +15,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from lerobot_caat.bench.grid import METHODS
-from lerobot_caat.bench.report import method_order, pooled_success
+from lerobot_caat.bench.report import curve_points, method_order, pooled_success
 from lerobot_caat.bench.stats import wilson_interval
 
 DTM_PAIRS = {"concat_dtm": "concat", "gate_dtm": "gate", "caat_numerical_dtm": "caat_numerical"}
@@ -197,27 +197,42 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
         ax.set_title("Success with the tactile input ablated\nat evaluation (same episodes)", fontsize=10)
         save(fig, "tactile_ablations.png")
 
-    # Learning curve (cells evaluated at more than the ranked checkpoints).
-    curve = [c for c in cells if len(c.data["checkpoints"]) > len(c.data["ranked_checkpoints"])]
+    # Learning curve (cells evaluated at more than the ranked checkpoints): the pooled success with its
+    # Wilson band, and each training seed as a thin line (the spread the band does not show).
+    curve = curve_points(cells)
     if curve:
-        fig, ax = plt.subplots(figsize=(5, 3.6))
-        by_method = defaultdict(list)
-        for c in curve:
-            by_method[(c.data["cell"]["task"], c.data["cell"]["demos"], c.data["cell"]["method"])].append(c)
-        for (task, d, m), cs in sorted(by_method.items()):
-            steps = sorted({int(s) for c in cs for s in c.data["checkpoints"]})
-            ys = []
-            for s in steps:
-                eps = [e for c in cs for e in c.data["checkpoints"].get(str(s), {"episodes": []})["episodes"]]
-                ys.append(100 * sum(e["success"] for e in eps) / max(1, len(eps)))
-            ax.plot(steps, ys, marker="o", label=f"{METHODS[m][0]} ({task}, {d})", color=color[m])
+        fig, ax = plt.subplots(figsize=(5.5, 3.8))
+        seeds = set()
+        for (task, d, m), points in sorted(curve.items()):
+            steps = sorted(points)
+            pooled = [
+                (sum(v[0] for v in points[s].values()), sum(v[1] for v in points[s].values())) for s in steps
+            ]
+            ys = [100 * k / n for k, n in pooled]
+            bands = [wilson_interval(k, n) for k, n in pooled]
+            label = f"{METHODS[m][0]} ({task}, {d})"
+            ax.plot(steps, ys, marker="o", label=label, color=color[m])
+            ax.fill_between(
+                steps, [100 * b[0] for b in bands], [100 * b[1] for b in bands], color=color[m], alpha=0.15
+            )
+            for seed in sorted({seed for s in steps for seed in points[s]}):
+                seeds.add(seed)
+                xs = [s for s in steps if seed in points[s]]
+                ax.plot(
+                    xs,
+                    [100 * points[s][seed][0] / points[s][seed][1] for s in xs],
+                    color=color[m],
+                    lw=0.7,
+                    alpha=0.5,
+                )
         ax.set_xlabel("training step")
         ax.set_ylabel("success %")
         ax.set_ylim(0, 100)
         ax.legend(fontsize=7)
-        seeds = sorted({c.data["cell"]["seed"] for c in curve})
         ax.set_title(
-            f"Success vs training step (training seeds {seeds}, same evaluation episodes)", fontsize=9
+            f"Success vs training step: pooled over training seeds {sorted(seeds)} (95% Wilson band),\n"
+            "thin lines per seed; the same evaluation episodes at every point",
+            fontsize=8,
         )
         save(fig, "learning_curve.png")
     return written

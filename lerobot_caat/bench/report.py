@@ -97,6 +97,47 @@ def _pooled_scores(cells: list[CellResult]) -> dict[int, float]:
     return {s: sum(v) / len(v) for s, v in per_seed.items()}
 
 
+def curve_points(
+    cells: list[CellResult],
+) -> dict[tuple[str, int, str], dict[int, dict[int, tuple[int, int]]]]:
+    """(task, demos, method) -> step -> training seed -> (successes, episodes), for the cells evaluated at more
+    checkpoints than they rank (`--curve` or the grid's `curve_checkpoints`)."""
+    points: dict = defaultdict(lambda: defaultdict(dict))
+    for c in cells:
+        if len(c.data["checkpoints"]) <= len(c.data["ranked_checkpoints"]):
+            continue
+        for step, ck in c.data["checkpoints"].items():
+            eps = ck["episodes"]
+            points[c.key][int(step)][c.data["cell"]["seed"]] = (sum(e["success"] for e in eps), len(eps))
+    return points
+
+
+def learning_curve_table(cells: list[CellResult]) -> list[str]:
+    """Success at every evaluated checkpoint, pooled over training seeds (Wilson), with each seed's value."""
+    points = curve_points(cells)
+    if not points:
+        return []
+    lines = [
+        "",
+        "## Learning curve (every evaluated checkpoint, pooled over training seeds; same evaluation episodes)",
+        "",
+        "| task | demos | method | step | success % | 95% Wilson | per seed % |",
+        "|---|---:|---|---:|---:|---|---|",
+    ]
+    for (task, demos, method), steps in sorted(
+        points.items(), key=lambda kv: (kv[0][0], -kv[0][1], method_order(METHODS).index(kv[0][2]))
+    ):
+        for step, per_seed in sorted(steps.items()):
+            k, n = sum(v[0] for v in per_seed.values()), sum(v[1] for v in per_seed.values())
+            lo, hi = wilson_interval(k, n)
+            seeds = ", ".join(f"{seed}: {_pct(v[0] / v[1])}" for seed, v in sorted(per_seed.items()))
+            lines.append(
+                f"| {task} | {demos} | {METHODS[method][0]} | {step} | {_pct(k / n)} | {_interval(lo, hi)} | "
+                f"{seeds} |"
+            )
+    return lines
+
+
 def _touch_summary(cells: list[CellResult]) -> str:
     eps = [e for c in cells for ck in c.ranked_episodes() for e in ck]
     if not eps:
@@ -349,6 +390,8 @@ def write_report(results: Path, figures: Path | None = None, compare_to: list[Pa
                     f"{', '.join(map(str, sorted(common)))} | {100 * mean:+.1f} | "
                     f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(seeds)} |"
                 )
+
+    lines += learning_curve_table(cells)
 
     # Touch ablations.
     lines += [
