@@ -17,6 +17,7 @@ from caat_test_utils import (
     TINY_ACT_ARGS,
     lerobot_train,
     run_cli,
+    run_clis_concurrently,
 )
 
 
@@ -26,15 +27,34 @@ def train(dataset, out: Path, *extra: str, steps: int = 2, batch_size: int = 4) 
     )[0]
 
 
-@pytest.mark.parametrize(
-    ("fusion", "scaling"),
-    [("caat", "binary"), ("caat", "learnable"), ("concat", "numerical"), ("gate", "numerical")],
-)
-def test_lerobot_train_each_fusion_mode(tactile_dataset, tmp_path, fusion, scaling):
-    ckpt = train(
-        tactile_dataset, tmp_path / "out", f"--policy.fusion={fusion}", f"--policy.scaling={scaling}"
+FUSION_MODES = [("caat", "binary"), ("caat", "learnable"), ("concat", "numerical"), ("gate", "numerical")]
+
+
+@pytest.fixture(scope="module")
+def fusion_checkpoints(tactile_dataset, tmp_path_factory) -> dict[tuple[str, str], Path]:
+    """One 2-step `lerobot-train` run per fusion mode, started together (independent runs)."""
+    repo_id, root = tactile_dataset
+    outs = {mode: tmp_path_factory.mktemp("fusion") / "out" for mode in FUSION_MODES}
+    common = [
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        "--policy.type=caat_act",
+        *TINY_ACT_ARGS,
+    ]
+    common += ["--steps=2", "--batch_size=4", "--save_freq=2", "--num_workers=0", "--wandb.enable=false"]
+    run_clis_concurrently(
+        "lerobot-train",
+        [
+            [*common, f"--output_dir={out}", f"--policy.fusion={fusion}", f"--policy.scaling={scaling}"]
+            for (fusion, scaling), out in outs.items()
+        ],
     )
-    config = json.loads((ckpt / "config.json").read_text())
+    return {mode: out / "checkpoints" / "000002" / "pretrained_model" for mode, out in outs.items()}
+
+
+@pytest.mark.parametrize(("fusion", "scaling"), FUSION_MODES)
+def test_lerobot_train_each_fusion_mode(fusion_checkpoints, fusion, scaling):
+    config = json.loads((fusion_checkpoints[(fusion, scaling)] / "config.json").read_text())
     assert config["type"] == "caat_act" and config["fusion"] == fusion and config["scaling"] == scaling
     assert sorted(config["tactile_features"]) == TACTILE_KEYS
     assert "observation.contact" not in config["input_features"]

@@ -17,7 +17,14 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 from caat_diffusion_test_utils import raw_observation  # noqa: E402
-from caat_test_utils import ACTION_DIM, TACTILE_KEYS, TINY_CAAT, TINY_DIFFUSION, lerobot_train, run_cli  # noqa: E402
+from caat_test_utils import (
+    ACTION_DIM,
+    TACTILE_KEYS,
+    TINY_CAAT,
+    TINY_DIFFUSION,
+    run_cli,
+    run_clis_concurrently,
+)  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401  (registers caat_diffusion before any config is parsed)
 from lerobot_caat.cli_args import cli_flags  # noqa: E402
@@ -26,19 +33,42 @@ from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import CAATDif
 torch.set_num_threads(1)
 
 
-def train(dataset, output_dir: Path, steps: int, overrides: dict | None = None, *extra: str):
-    flags = cli_flags("policy", {**TINY_DIFFUSION, **TINY_CAAT, **(overrides or {})})
-    args = [*flags, "--dataset.use_imagenet_stats=false", "--seed=1", *extra]
-    return lerobot_train("caat_diffusion", dataset, output_dir, *args, steps=steps)[1]
+def train_args(dataset, output_dir: Path, fusion: str) -> list[str]:
+    """A 2-step run of the real CLI with a tiny denoiser."""
+    repo_id, root = dataset
+    flags = cli_flags("policy", {**TINY_DIFFUSION, **TINY_CAAT, "fusion": fusion})
+    return [
+        "--policy.type=caat_diffusion",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        f"--output_dir={output_dir}",
+        "--steps=2",
+        "--batch_size=4",
+        "--save_freq=2",
+        "--log_freq=1",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        *flags,
+        "--dataset.use_imagenet_stats=false",
+        "--seed=1",
+    ]
 
 
 @pytest.fixture(scope="module")
-def trained(tactile_dataset, tmp_path_factory) -> Path:
-    """A caat-fusion run of the real CLI (2 steps); returns its output dir."""
-    out = tmp_path_factory.mktemp("runs") / "caat"
-    proc = train(tactile_dataset, out, 2)
-    assert "contact_loss" in proc.stdout + proc.stderr
-    return out
+def runs(tactile_dataset, tmp_path_factory) -> dict[str, Path]:
+    """Fusion -> output dir of a 2-step run per fusion mode, started together (independent runs)."""
+    outs = {f: tmp_path_factory.mktemp("runs") / f for f in ("caat", "concat", "gate")}
+    procs = run_clis_concurrently(
+        "lerobot-train", [train_args(tactile_dataset, o, f) for f, o in outs.items()]
+    )
+    assert "contact_loss" in procs[0].stdout + procs[0].stderr
+    return outs
+
+
+@pytest.fixture(scope="module")
+def trained(runs) -> Path:
+    """The caat-fusion run's output dir."""
+    return runs["caat"]
 
 
 def pretrained_dir(run: Path) -> Path:
@@ -69,9 +99,8 @@ def test_cli_train_caat_writes_checkpoint(trained):
 
 
 @pytest.mark.parametrize("fusion", ["concat", "gate"])
-def test_cli_train_other_fusion_modes(tactile_dataset, tmp_path, fusion):
-    train(tactile_dataset, tmp_path / fusion, 2, {"fusion": fusion})
-    config = json.loads((pretrained_dir(tmp_path / fusion) / "config.json").read_text())
+def test_cli_train_other_fusion_modes(runs, fusion):
+    config = json.loads((pretrained_dir(runs[fusion]) / "config.json").read_text())
     assert config["fusion"] == fusion
 
 
