@@ -283,6 +283,10 @@ def test_training_reference_is_first_frame_of_the_same_episode(tactile_dataset):
         for s, key in enumerate(TACTILE_KEYS):
             expected = prepare_tactile(first[key], (16, 16), "symmetric")
             torch.testing.assert_close(inputs.reference[row, s], expected, atol=0, rtol=0)
+    # The session dataset's episodes start out of contact: nothing to warn about, and the policy's cache
+    # reads the label key the config names.
+    assert policy._reference_cache.contact_label_key == "observation.contact"
+    assert policy._reference_cache.touched_episodes == []
 
 
 def _first_frame_batch(ds, idx: list[int]) -> dict:

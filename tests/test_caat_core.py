@@ -417,3 +417,28 @@ def test_reference_feature_cache_reuses_only_identical_frames_and_weights():
         assert not hit(captured + 1, (0,))
     cache.clear()
     assert cache.lookup(captured, (0,)) is None
+
+
+@pytest.mark.parametrize("starts_in_contact", [True, False])
+def test_first_frame_reference_of_an_episode_that_starts_in_contact_is_warned_about(
+    tmp_path, caplog, starts_in_contact
+):
+    """A touched first frame as the reference masks that contact: the cache names the episode and the fix."""
+    import logging
+
+    from caat_test_utils import TACTILE_KEYS, write_tactile_dataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_caat.core.reference import EpisodeReferenceCache
+
+    root = write_tactile_dataset(tmp_path / "ds", episodes=2, frames=4, contact_at_start=starts_in_contact)
+    meta = LeRobotDatasetMetadata("local/caat_tiny", root=root)
+    cache = EpisodeReferenceCache(meta, TACTILE_KEYS, lambda x: x, contact_label_key="observation.contact")
+    with caplog.at_level(logging.WARNING, logger="lerobot_caat.core.reference"):
+        cache(torch.tensor([1, 0, 1]), torch.device("cpu"))
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    if starts_in_contact:
+        assert sorted(cache.touched_episodes) == [0, 1] and len(warnings) == 1
+        assert "starts in contact" in warnings[0] and "--policy.reference_mode=image" in warnings[0]
+    else:
+        assert cache.touched_episodes == [] and warnings == []

@@ -235,6 +235,7 @@ class CAATPolicyMixin:
                 tactile_transform(self.config),
                 form=self.config.tactile_form,
                 keys_2d=self.config.tactile_keys_2d,
+                contact_label_key=self.config.contact_label_key,
             )
         reference = self._reference_cache(episode_index, tactile.device).to(tactile.dtype)
         # With an observation history (B, T, S, C, H, W) the one reference serves every step.

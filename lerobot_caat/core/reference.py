@@ -66,6 +66,10 @@ class EpisodeReferenceCache:
     Dataset images decode to ``uint8 / 255`` exactly, so storing uint8 loses nothing and keeps a
     150-episode, two-sensor, 256x256 cache under 60 MB. Taxel arrays are raw floats: quantising them would
     make the reference differ from the frame it was read from. ``keys_2d``: taxel keys recorded as (H, W).
+
+    ``contact_label_key``: where the dataset records contact; an episode whose first frame is labelled in
+    contact has a touched reference, against which Dynamic Tactile Masking sees that contact as "no change"
+    and masks it. The first such episode is warned about (with the fix); all are listed in ``touched_episodes``.
     """
 
     def __init__(
@@ -75,12 +79,15 @@ class EpisodeReferenceCache:
         prepare: Callable[[Tensor], Tensor],
         form: str = "image",
         keys_2d: list[str] | None = None,
+        contact_label_key: str | None = None,
     ):
         self.meta = dataset_meta
         self.tactile_keys = list(tactile_keys)
         self.prepare = prepare
         self.form = form
         self.keys_2d = set(keys_2d or [])
+        self.contact_label_key = contact_label_key
+        self.touched_episodes: list[int] = []
         self._frames: dict[int, Tensor] = {}
         self._dataset = None
         self._starts: Tensor | None = None
@@ -96,6 +103,7 @@ class EpisodeReferenceCache:
             raise RuntimeError(
                 f"dataset frame {start} belongs to episode {int(item['episode_index'])}, not {episode}."
             )
+        self._check_no_contact(episode, item)
         frames = []
         for key in self.tactile_keys:
             if key not in item:
@@ -106,6 +114,24 @@ class EpisodeReferenceCache:
             else:
                 frames.append((item[key] * 255.0).round().clamp(0, 255).to(torch.uint8))
         return torch.stack(frames)
+
+    def _check_no_contact(self, episode: int, item: dict) -> None:
+        label = item.get(self.contact_label_key) if self.contact_label_key else None
+        if label is None or not bool((torch.as_tensor(label) > 0.5).any()):
+            return
+        self.touched_episodes.append(episode)
+        if len(self.touched_episodes) == 1:
+            logger.warning(
+                "reference_mode='first_frame', but episode %d starts in contact (`%s` = %s at its first frame): "
+                "its reference is a touched frame, so Dynamic Tactile Masking treats that contact as unchanged "
+                "background and masks it (a task that starts with the object in hand loses all touch this way). "
+                "Give a no-contact reference instead: `--policy.reference_mode=image "
+                "--policy.reference_images=[<dataset>/meta/tactile_reference/<sensor>.png,...]` (the collector "
+                "writes them) or `--policy.reference_mode=key`.",
+                episode,
+                self.contact_label_key,
+                torch.as_tensor(label).tolist(),
+            )
 
     def first_index(self, episode_index: Tensor) -> Tensor:
         """(B,) episode indices -> (B,) dataset index of each episode's first frame (on the CPU)."""
