@@ -220,6 +220,29 @@ def test_learning_curve_table_pools_seeds_per_step_with_wilson_intervals(tmp_pat
         rows[0]
         == f"| LiftBottle-v0 | 2 | Concat + DTM | 2 | 40.0 | [{100 * lo:.1f}, {100 * hi:.1f}] | 1: 30.0, 2: 50.0 |"
     )
-    assert rows[1].startswith("| LiftBottle-v0 | 2 | Concat + DTM | 4 | 70.0 |") and len(rows) == 2
+    assert rows[1].startswith("| LiftBottle-v0 | 2 | Concat + DTM | 4 | 70.0 |") and len(rows) == 3
+    # The budget row (window = the one ranked checkpoint): best at the last step, so no plateau is shown.
+    assert rows[2] == (
+        "| LiftBottle-v0 | 2 | 1, 2 | Concat + DTM: 2: 40.0, 4: 70.0 | 4 (the curve's last step: no plateau shown) |"
+    )
     # A cell evaluated only at its ranked checkpoints is not a curve.
     assert learning_curve_table([cell(3, {"4": 1})]) == []
+
+
+def test_step_budget_is_the_smallest_step_within_five_points_of_every_methods_best():
+    from lerobot_caat.bench.report import step_budget, window_scores
+
+    # One seed, 100 episodes per checkpoint: concat 17, 46, 58, 60, 58, 71, 54, 61 % at steps 300..2400.
+    concat = {300 * (i + 1): {1000: (k, 100)} for i, k in enumerate([17, 46, 58, 60, 58, 71, 54, 61])}
+    caat = {300 * (i + 1): {1000: (k, 100)} for i, k in enumerate([32, 43, 51, 71, 73, 70, 54, 62])}
+    scores = {"concat_dtm": window_scores(concat, 2), "caat_numerical_dtm": window_scores(caat, 2)}
+    assert scores["concat_dtm"] == pytest.approx(
+        {600: 0.315, 900: 0.52, 1200: 0.59, 1500: 0.59, 1800: 0.645, 2100: 0.625, 2400: 0.575}
+    )
+    assert min(scores["concat_dtm"]) == 600  # the first full window of two checkpoints
+    # concat's best is 64.5 (1800): 59.0 at 1500 is 5.5 below; CAAT's best 72.0 (1500) and 71.5 at 1800.
+    assert step_budget(scores) == 1800
+    assert step_budget({"concat_dtm": scores["concat_dtm"]}) == 1800
+    assert step_budget({"caat_numerical_dtm": scores["caat_numerical_dtm"]}) == 1500
+    # Seeds pool by episodes: (30 + 50) / 200 at one step.
+    assert window_scores({300: {1: (30, 100), 2: (50, 100)}}, 1) == {300: 0.4}

@@ -112,6 +112,27 @@ def curve_points(
     return points
 
 
+def window_scores(steps: dict[int, dict[int, tuple[int, int]]], window: int) -> dict[int, float]:
+    """Step S -> success pooled over training seeds and the ``window`` evaluated checkpoints ending at S (what a
+    grid with budget S and ``rank_checkpoints=window`` would rank); only steps with a full window."""
+    ordered = sorted(steps)
+    scores = {}
+    for i in range(window - 1, len(ordered)):
+        pooled = [v for s in ordered[i - window + 1 : i + 1] for v in steps[s].values()]
+        scores[ordered[i]] = sum(k for k, _ in pooled) / sum(n for _, n in pooled)
+    return scores
+
+
+def step_budget(scores: dict[str, dict[int, float]], tolerance: float = 0.05) -> int | None:
+    """The smallest step at which every method's window score is within ``tolerance`` of its own best (the
+    rule of docs/results.md, "How the step budget is chosen"); None if the methods share no such step."""
+    common = sorted(set.intersection(*(set(v) for v in scores.values())))
+    best = {m: max(v.values()) for m, v in scores.items()}
+    return next(
+        (s for s in common if all(v[s] >= best[m] - tolerance - 1e-9 for m, v in scores.items())), None
+    )
+
+
 def learning_curve_table(cells: list[CellResult]) -> list[str]:
     """Success at every evaluated checkpoint, pooled over training seeds (Wilson), with each seed's value."""
     points = curve_points(cells)
@@ -135,6 +156,34 @@ def learning_curve_table(cells: list[CellResult]) -> list[str]:
                 f"| {task} | {demos} | {METHODS[method][0]} | {step} | {_pct(k / n)} | {_interval(lo, hi)} | "
                 f"{seeds} |"
             )
+    window = max(len(c.data["ranked_checkpoints"]) for c in cells)
+    lines += [
+        "",
+        f'Step budget (docs/results.md, "How the step budget is chosen"): each method\'s success pooled over '
+        f"training seeds and the {window} checkpoints ending at a step (what a grid with that budget ranks); the "
+        "budget is the smallest step at which every method is within 5 points of its own best.",
+        "",
+        "| task | demos | seeds | window score per step % | budget |",
+        "|---|---:|---|---|---:|",
+    ]
+    settings: dict[tuple[str, int], dict[str, dict]] = defaultdict(dict)
+    for (task, demos, method), steps in points.items():
+        settings[(task, demos)][method] = steps
+    for (task, demos), methods in sorted(settings.items()):
+        scores = {m: window_scores(steps, window) for m, steps in methods.items()}
+        budget = step_budget(scores)
+        last = max(max(steps) for steps in methods.values())
+        text = "; ".join(
+            f"{METHODS[m][0]}: " + ", ".join(f"{s}: {_pct(v)}" for s, v in sorted(scores[m].items()))
+            for m in method_order(methods)
+        )
+        seeds = sorted({seed for steps in methods.values() for per in steps.values() for seed in per})
+        verdict = (
+            "none"
+            if budget is None
+            else f"{budget}" + (" (the curve's last step: no plateau shown)" if budget == last else "")
+        )
+        lines.append(f"| {task} | {demos} | {', '.join(map(str, seeds))} | {text} | {verdict} |")
     return lines
 
 
