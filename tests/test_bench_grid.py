@@ -246,3 +246,53 @@ def test_step_budget_is_the_smallest_step_within_five_points_of_every_methods_be
     assert step_budget({"caat_numerical_dtm": scores["caat_numerical_dtm"]}) == 1500
     # Seeds pool by episodes: (30 + 50) / 200 at one step.
     assert window_scores({300: {1: (30, 100), 2: (50, 100)}}, 1) == {300: 0.4}
+
+
+def test_pool_with_adds_same_setting_cells_of_another_grid_and_leaves_out_the_rest(tmp_path):
+    """Own grid: pilot's concat cells; pooled: pilot's camera cells of the same settings (100 and 25 demos) and
+    one camera cell with other settings (left out, counted)."""
+    import shutil
+    from pathlib import Path
+
+    from lerobot_caat.bench.report import write_report
+
+    src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "pilot" / "cells"
+    own, other = tmp_path / "own", tmp_path / "other"
+    (own / "cells").mkdir(parents=True)
+    (other / "cells").mkdir(parents=True)
+    for seed in (1000, 1001):
+        name = f"LiftBottle-v0__concat_dtm__100demos__seed{seed}.json"
+        shutil.copy(src / name, own / "cells" / name)
+    shutil.copy(src / "LiftBottle-v0__camera_only__100demos__seed1000.json", other / "cells")
+    shutil.copy(src / "LiftBottle-v0__camera_only__25demos__seed1000.json", other / "cells")
+    changed = json.loads((src / "LiftBottle-v0__camera_only__100demos__seed1001.json").read_text())
+    changed["signature"] = "somethingelse"
+    (other / "cells" / "LiftBottle-v0__camera_only__100demos__seed1001.json").write_text(json.dumps(changed))
+    signature = json.loads((src / "LiftBottle-v0__concat_dtm__100demos__seed1000.json").read_text())[
+        "signature"
+    ]
+
+    report = write_report(own, pool_with=[other], signature=signature, tasks={"LiftBottle-v0"})
+    note = (
+        "Including 2 cells pooled from grid `other` (same settings); 1 of its cells left out: other settings."
+    )
+    assert note in report
+    success = report.split("## Success per method")[1].split("##")[0]
+    camera = next(line for line in success.splitlines() if "| 100 | Camera + state" in line)
+    assert camera.startswith("| LiftBottle-v0 | 100 | Camera + state (no touch) | 1 |") and "1000: " in camera
+    assert "| LiftBottle-v0 | 25 | Camera + state (no touch) | 1 |" in success
+    pairs = report.split("## Paired differences (same evaluation episodes")[1].split("##")[0]
+    assert any("| Concat + DTM | Camera + state (no touch) | 1000 |" in line for line in pairs.splitlines())
+    # Another task's grid takes none of them.
+    assert "Camera" not in write_report(own, pool_with=[other], signature=signature, tasks={"InsertTube-v0"})
+    with pytest.raises(ValueError, match="needs this grid's `signature` and `tasks`"):
+        write_report(own, pool_with=[other])
+
+
+def test_pool_with_naming_the_grid_itself_is_refused(tmp_path):
+    raw = json.loads((ROOT / "benchmarks/grids/cpu_lift_variants.json").read_text())
+    raw["pool_with"] = ["cpu_lift_variants"]
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(raw))
+    with pytest.raises(ValueError, match=r"grid.pool_with names this grid itself \('cpu_lift_variants'\)"):
+        GridConfig.from_json(path)

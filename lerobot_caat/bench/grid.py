@@ -95,6 +95,10 @@ class GridConfig:
     # Names of other grids under results_dir whose cells the report pairs against this grid's (same task,
     # budget and method, shared evaluation seeds): e.g. one setting changed through policy_overrides.
     compare_to: list[str] = field(default_factory=list)
+    # Names of other grids under results_dir run with the same settings (the same signature) whose finished
+    # cells of this grid's tasks and budgets join its tables and plots, never rerun from here: e.g. the DTM
+    # methods of `cpu_main` beside the no-DTM variants of `cpu_lift_variants` (the paper's Table 3).
+    pool_with: list[str] = field(default_factory=list)
 
     @classmethod
     def from_json(cls, path: str | Path) -> GridConfig:
@@ -123,8 +127,9 @@ class GridConfig:
                 f"grid.demos={self.demos}: every budget must be in [1, collect.num_episodes="
                 f"{self.collect.num_episodes}] (smaller budgets are subsets of one collection)."
             )
-        if self.name in self.compare_to:
-            raise ValueError(f"grid.compare_to names this grid itself ({self.name!r}).")
+        for key in ("compare_to", "pool_with"):
+            if self.name in getattr(self, key):
+                raise ValueError(f"grid.{key} names this grid itself ({self.name!r}).")
         if not self.train_seeds:
             raise ValueError("grid.train_seeds: expected at least one seed.")
         for ab in self.eval.ablations:

@@ -315,13 +315,50 @@ def comparison_table(groups: dict, baseline: Path) -> list[str]:
     return lines
 
 
-def write_report(results: Path, figures: Path | None = None, compare_to: list[Path] = ()) -> str:
+def pooled_cells(
+    own: list[CellResult], others: list[Path], signature: str, tasks: set[str]
+) -> tuple[list[CellResult], list[str]]:
+    """The finished cells of other grids' results folders that join this grid's: same ``signature`` (grid
+    settings), one of this grid's ``tasks`` (any budget: a data-efficiency grid gains the main grid's 100
+    demos), a cell id this grid does not have. Returns them and one line per folder saying what was taken and
+    what was left out."""
+    taken, notes, ids = [], [], {c.data["cell_id"] for c in own}
+    for folder in others:
+        cells = load_cells(Path(folder))
+        mine = [c for c in cells if c.key[0] in tasks and c.data["cell_id"] not in ids]
+        same = [c for c in mine if c.data["signature"] == signature]
+        taken += same
+        ids |= {c.data["cell_id"] for c in same}
+        other = len(mine) - len(same)
+        notes.append(
+            f"{len(same)} cells pooled from grid `{Path(folder).name}` (same settings)"
+            + (f"; {other} of its cells left out: other settings" if other else "")
+        )
+    return taken, notes
+
+
+def write_report(
+    results: Path,
+    figures: Path | None = None,
+    compare_to: list[Path] = (),
+    pool_with: list[Path] = (),
+    signature: str | None = None,
+    tasks: set[str] | None = None,
+) -> str:
     """Write ``results.md`` and ``results.csv`` (and plots) for one grid; returns the Markdown.
 
     ``compare_to``: results folders of other grids to pair against (:func:`comparison_table`).
+    ``pool_with``: results folders whose cells with this grid's ``signature`` and ``tasks`` join this grid's
+    cells (:func:`pooled_cells`).
     """
     results = Path(results)
     cells = load_cells(results)
+    pool_notes: list[str] = []
+    if pool_with:
+        if signature is None or tasks is None:
+            raise ValueError("write_report(pool_with=...) needs this grid's `signature` and `tasks`.")
+        extra, pool_notes = pooled_cells(cells, list(pool_with), signature, tasks)
+        cells += extra
     if not cells:
         return f"no finished cells under {results / 'cells'}"
     groups = _group(cells)
@@ -340,6 +377,7 @@ def write_report(results: Path, figures: Path | None = None, compare_to: list[Pa
         f"{len(cells)} cells, finished {dates[0]} .. {dates[-1]}; code {', '.join(commits)}; "
         f"grid settings {', '.join(signatures)}{' (MIXED: cells come from different settings)' if len(signatures) > 1 else ''}; "
         f"machine {', '.join(machines)}.",
+        *([f"Including {'; '.join(pool_notes)}."] if pool_notes else []),
         "",
         "## Success per method (ranked checkpoints x training seeds x evaluation episodes)",
         "",

@@ -110,7 +110,15 @@ class GridRunner:
         from lerobot_caat.bench.report import write_report
 
         others = [Path(self.grid.results_dir) / name for name in self.grid.compare_to]
-        return write_report(self.results, self.figures, compare_to=others)
+        pooled = [Path(self.grid.results_dir) / name for name in self.grid.pool_with]
+        return write_report(
+            self.results,
+            self.figures,
+            compare_to=others,
+            pool_with=pooled,
+            signature=self.grid.signature_hash(),
+            tasks=set(self.grid.tasks),
+        )
 
     # ------------------------------------------------------------------ paths
     def cell_path(self, cell: Cell) -> Path:
