@@ -172,15 +172,13 @@ def run_clis_concurrently(
     return [_check(name, p) for p in done]
 
 
-def lerobot_train(
+def lerobot_train_args(
     policy_type: str, dataset: tuple[str, Path], out: Path, *args: str, steps: int = 2, batch_size: int = 4
-) -> tuple[Path, subprocess.CompletedProcess]:
-    """Train ``policy_type`` with the real ``lerobot-train`` on a test dataset (repo_id, root), checkpointing
-    at the last step. ``args``: the policy's tiny sizes and anything else. Returns that checkpoint's
-    ``pretrained_model`` folder and the finished process."""
+) -> list[str]:
+    """``lerobot-train`` flags for a short run on a test dataset (repo_id, root), checkpointing at the last step;
+    ``args``: the policy's tiny sizes and anything else."""
     repo_id, root = dataset
-    proc = run_cli(
-        "lerobot-train",
+    return [
         f"--policy.type={policy_type}",
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}",
@@ -192,6 +190,17 @@ def lerobot_train(
         "--num_workers=0",
         "--wandb.enable=false",
         *args,
+    ]
+
+
+def lerobot_train(
+    policy_type: str, dataset: tuple[str, Path], out: Path, *args: str, steps: int = 2, batch_size: int = 4
+) -> tuple[Path, subprocess.CompletedProcess]:
+    """Train ``policy_type`` with the real ``lerobot-train`` (flags of :func:`lerobot_train_args`). Returns the
+    last checkpoint's ``pretrained_model`` folder and the finished process."""
+    proc = run_cli(
+        "lerobot-train",
+        *lerobot_train_args(policy_type, dataset, out, *args, steps=steps, batch_size=batch_size),
     )
     return out / "checkpoints" / f"{steps:06d}" / "pretrained_model", proc
 

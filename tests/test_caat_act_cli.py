@@ -16,6 +16,7 @@ from caat_test_utils import (
     TACTILE_SIZE,
     TINY_ACT_ARGS,
     lerobot_train,
+    lerobot_train_args,
     run_cli,
     run_clis_concurrently,
 )
@@ -33,20 +34,19 @@ FUSION_MODES = [("caat", "binary"), ("caat", "learnable"), ("concat", "numerical
 @pytest.fixture(scope="module")
 def fusion_checkpoints(tactile_dataset, tmp_path_factory) -> dict[tuple[str, str], Path]:
     """One 2-step `lerobot-train` run per fusion mode, started together (independent runs)."""
-    repo_id, root = tactile_dataset
     outs = {mode: tmp_path_factory.mktemp("fusion") / "out" for mode in FUSION_MODES}
-    common = [
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        "--policy.type=caat_act",
-        *TINY_ACT_ARGS,
-    ]
-    common += ["--steps=2", "--batch_size=4", "--save_freq=2", "--num_workers=0", "--wandb.enable=false"]
     run_clis_concurrently(
         "lerobot-train",
         [
-            [*common, f"--output_dir={out}", f"--policy.fusion={fusion}", f"--policy.scaling={scaling}"]
-            for (fusion, scaling), out in outs.items()
+            lerobot_train_args(
+                "caat_act",
+                tactile_dataset,
+                out,
+                *TINY_ACT_ARGS,
+                f"--policy.fusion={f}",
+                f"--policy.scaling={sc}",
+            )
+            for (f, sc), out in outs.items()
         ],
     )
     return {mode: out / "checkpoints" / "000002" / "pretrained_model" for mode, out in outs.items()}

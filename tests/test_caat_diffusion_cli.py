@@ -22,6 +22,7 @@ from caat_test_utils import (
     TACTILE_KEYS,
     TINY_CAAT,
     TINY_DIFFUSION,
+    lerobot_train_args,
     run_cli,
     run_clis_concurrently,
 )  # noqa: E402
@@ -35,23 +36,10 @@ torch.set_num_threads(1)
 
 def train_args(dataset, output_dir: Path, fusion: str) -> list[str]:
     """A 2-step run of the real CLI with a tiny denoiser."""
-    repo_id, root = dataset
     flags = cli_flags("policy", {**TINY_DIFFUSION, **TINY_CAAT, "fusion": fusion})
-    return [
-        "--policy.type=caat_diffusion",
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        f"--output_dir={output_dir}",
-        "--steps=2",
-        "--batch_size=4",
-        "--save_freq=2",
-        "--log_freq=1",
-        "--num_workers=0",
-        "--wandb.enable=false",
-        *flags,
-        "--dataset.use_imagenet_stats=false",
-        "--seed=1",
-    ]
+    return lerobot_train_args(
+        "caat_diffusion", dataset, output_dir, *flags, "--dataset.use_imagenet_stats=false", "--seed=1"
+    )
 
 
 @pytest.fixture(scope="module")

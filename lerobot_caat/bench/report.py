@@ -112,14 +112,19 @@ def curve_points(
     return points
 
 
+def pooled_counts(per_seed: dict[int, tuple[int, int]]) -> tuple[int, int]:
+    """Training seed -> (successes, episodes) at one step: the totals over seeds."""
+    return sum(k for k, _ in per_seed.values()), sum(n for _, n in per_seed.values())
+
+
 def window_scores(steps: dict[int, dict[int, tuple[int, int]]], window: int) -> dict[int, float]:
     """Step S -> success pooled over training seeds and the ``window`` evaluated checkpoints ending at S (what a
     grid with budget S and ``rank_checkpoints=window`` would rank); only steps with a full window."""
     ordered = sorted(steps)
     scores = {}
     for i in range(window - 1, len(ordered)):
-        pooled = [v for s in ordered[i - window + 1 : i + 1] for v in steps[s].values()]
-        scores[ordered[i]] = sum(k for k, _ in pooled) / sum(n for _, n in pooled)
+        counts = [pooled_counts(steps[s]) for s in ordered[i - window + 1 : i + 1]]
+        scores[ordered[i]] = sum(k for k, _ in counts) / sum(n for _, n in counts)
     return scores
 
 
@@ -149,7 +154,7 @@ def learning_curve_table(cells: list[CellResult]) -> list[str]:
         points.items(), key=lambda kv: (kv[0][0], -kv[0][1], method_order(METHODS).index(kv[0][2]))
     ):
         for step, per_seed in sorted(steps.items()):
-            k, n = sum(v[0] for v in per_seed.values()), sum(v[1] for v in per_seed.values())
+            k, n = pooled_counts(per_seed)
             lo, hi = wilson_interval(k, n)
             seeds = ", ".join(f"{seed}: {_pct(v[0] / v[1])}" for seed, v in sorted(per_seed.items()))
             lines.append(
