@@ -178,3 +178,53 @@ def test_caat_pi0_packed_equals_unpacked(tokenizer, fusion, pattern):
         with torch.no_grad():
             actions.append(policy.model.sample_actions(*model_inputs(policy, batch), noise=noise))
     torch.testing.assert_close(actions[0], actions[1], **TOLERANCE)
+
+
+@pytest.mark.parametrize("pre_norm", [False, True])
+def test_act_encoder_on_real_tokens_equals_the_padded_encoder(pre_norm):
+    """``encode_real_tokens`` (per-token layers on the real rows only) against LeRobot's own encoder call
+    with the key padding mask: the same outputs at every real position and the same gradients, in float64."""
+    from lerobot.policies.act.modeling_act import ACTEncoder
+
+    from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
+    from lerobot_caat.policies.caat_act.modeling_caat_act import encode_real_tokens
+
+    torch.manual_seed(0)
+    config = CAATACTConfig(dim_model=16, n_heads=4, dim_feedforward=32, n_encoder_layers=2, dropout=0.0)
+    config.pre_norm = pre_norm
+    encoder = ACTEncoder(config).double()
+    length, bsz = 7, 3
+    padding = torch.zeros(bsz, length, dtype=torch.bool)
+    padding[1, 5:] = True
+    padding[2, 2:] = True
+    x = torch.randn(length, bsz, 16, dtype=torch.float64, requires_grad=True)
+    pos = torch.randn(length, 1, 16, dtype=torch.float64)
+    outputs, grads = [], []
+    for run in (encode_real_tokens, None):
+        encoder.zero_grad()
+        x.grad = None
+        out = encoder(x, pos, key_padding_mask=padding) if run is None else run(encoder, x, pos, padding)
+        real = out.transpose(0, 1)[~padding]  # (N, D), the rows anything reads
+        (real * torch.linspace(-1, 1, real.numel(), dtype=torch.float64).view_as(real)).sum().backward()
+        outputs.append(real.detach())
+        grads.append([x.grad.clone(), *(p.grad.clone() for p in encoder.parameters())])
+        if run is not None:
+            assert out.transpose(0, 1)[padding].abs().max() == 0  # padding comes back as zeros
+    torch.testing.assert_close(outputs[0], outputs[1], rtol=0.0, atol=1e-12)
+    for got, expected in zip(*grads, strict=True):
+        torch.testing.assert_close(got, expected, rtol=0.0, atol=1e-12)
+
+
+def test_caat_act_training_runs_the_encoder_on_real_tokens_when_packed(monkeypatch):
+    """The packed path with padding is the real-token encoder (so the equality tests above cover it)."""
+    from lerobot_caat.policies.caat_act import modeling_caat_act
+
+    calls = []
+    real = modeling_caat_act.encode_real_tokens
+    monkeypatch.setattr(modeling_caat_act, "encode_real_tokens", lambda *a: calls.append(1) or real(*a))
+    policy = act_policy(fusion="caat", reference_mode="key", reference_keys=["ref_l", "ref_r"])
+    batch = _touch(act_batch(3, references=True), "-qa")
+    for pack in (False, True):
+        policy.config.pack_kept_tactile_tokens = pack
+        policy.forward(dict(batch))
+        assert len(calls) == int(pack)

@@ -5,7 +5,8 @@ state depends on it and its own state is never read: removing it from the sequen
 cost. :func:`pack_kept_tokens` moves each sample's kept tokens to the front (their order kept) and cuts the
 batch to the largest kept count K; samples with fewer kept tokens are padded with ignored keys. Encoder and
 readout cost then scale with the keep ratio instead of the sensor resolution (on LiftBottle-v0 about a
-quarter of the tokens are kept).
+quarter of the tokens are kept). Within a batch the padding still costs every per-token layer;
+:class:`TokenRows` and :func:`row_self_attention` run a transformer layer on the real tokens only.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
 
 
 @dataclass
@@ -77,3 +79,64 @@ def tactile_sequence(
     values = (tokens,) if positions is None else (tokens, positions.expand_as(tokens))
     packed = pack_kept_tokens(~ignored, *values)
     return packed.values[0], (None if positions is None else packed.values[1]), packed.ignored_keys
+
+
+@dataclass
+class TokenRows:
+    """The real tokens of a padded batch as rows: per-token layers run on these rows only.
+
+    Packing leaves a batch as wide as its sample with the most kept tokens; the others carry padding that
+    every per-token layer (projections, feed-forward, norms) would still compute. Here those layers see
+    only the N real tokens; attention scatters them back to the padded (B, L) layout, where padding is no
+    key. Padding rows come back as zeros (no query is ever read there).
+    """
+
+    # (N,) indices of the real tokens in the batch-first flattened (B * L) layout, in order.
+    index: Tensor
+    # (B, L) of the padded layout.
+    shape: tuple[int, int]
+    # (B, 1, 1, L) True for keys that take part (the attention mask of the padded layout).
+    allowed_keys: Tensor
+
+    @classmethod
+    def from_padding(cls, key_padding_mask: Tensor) -> TokenRows:
+        """From a (B, L) mask, True for padding (ignored keys). Costs one host sync (the row count)."""
+        bsz, length = key_padding_mask.shape
+        index = (~key_padding_mask).reshape(-1).nonzero().squeeze(1)
+        return cls(index=index, shape=(bsz, length), allowed_keys=~key_padding_mask[:, None, None, :])
+
+    def gather(self, x: Tensor) -> Tensor:
+        """(B, L, ...) -> (N, ...)."""
+        return x.reshape(-1, *x.shape[2:]).index_select(0, self.index)
+
+    def scatter(self, rows: Tensor) -> Tensor:
+        """(N, ...) -> (B, L, ...), zeros at the padding."""
+        flat = rows.new_zeros(self.shape[0] * self.shape[1], *rows.shape[1:])
+        return flat.index_copy(0, self.index, rows).reshape(*self.shape, *rows.shape[1:])
+
+
+def row_self_attention(attn: nn.MultiheadAttention, x: Tensor, qk: Tensor, rows: TokenRows) -> Tensor:
+    """``attn(qk, qk, x)`` over the real tokens only, with ``attn``'s parameters.
+
+    The in- and out-projections run on the N rows; the attention itself on the padded layout with the
+    padding masked as keys, as ``nn.MultiheadAttention(..., key_padding_mask=...)`` computes it (dropout on
+    the attention weights in training). Args: x (N, D) values' input, qk (N, D) queries' and keys' input
+    (e.g. with positions added). Returns (N, D).
+    """
+    dim, heads = attn.embed_dim, attn.num_heads
+    weight, bias = attn.in_proj_weight, attn.in_proj_bias
+    q, k = F.linear(qk, weight[: 2 * dim], None if bias is None else bias[: 2 * dim]).chunk(2, dim=-1)
+    v = F.linear(x, weight[2 * dim :], None if bias is None else bias[2 * dim :])
+
+    def heads_first(t: Tensor) -> Tensor:  # (N, D) -> (B, heads, L, head_dim)
+        return rows.scatter(t).unflatten(-1, (heads, dim // heads)).transpose(1, 2)
+
+    out = F.scaled_dot_product_attention(
+        heads_first(q),
+        heads_first(k),
+        heads_first(v),
+        attn_mask=rows.allowed_keys,
+        dropout_p=attn.dropout if attn.training else 0.0,
+    )
+    out = rows.gather(out.transpose(1, 2).flatten(2))
+    return F.linear(out, attn.out_proj.weight, attn.out_proj.bias)

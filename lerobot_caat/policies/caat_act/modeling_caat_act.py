@@ -5,6 +5,8 @@ Only the units that change are overridden:
   passes their key mask, applies the gate, and hands the decoder a readout description;
 - :class:`CAATACTDecoderLayer` (``ACTDecoderLayer`` subclass): cross-attention becomes the modality-
   partitioned readout; parameter names are unchanged, so stock ACT checkpoints load.
+- :func:`encode_real_tokens`: ACT's own encoder layers run on the real tokens of a packed batch only
+  (:class:`~lerobot_caat.core.token_packing.TokenRows`); same modules, same outputs.
 Everything else (ResNet backbone, VAE, L1/KL loss, action queue, temporal ensembling, lr groups) is ACT's.
 Without tactile sensors the stock modules and code paths run unchanged.
 """
@@ -19,6 +21,8 @@ from lerobot.policies.act.modeling_act import (
     ACT,
     ACTDecoder,
     ACTDecoderLayer,
+    ACTEncoder,
+    ACTEncoderLayer,
     ACTPolicy,
     ACTTemporalEnsembler,
 )
@@ -30,6 +34,7 @@ from lerobot_caat.core.constants import ModalityGroup
 from lerobot_caat.core.fusion import ModalityLayout, group_scales, partitioned_attention
 from lerobot_caat.core.policy_mixin import CAATHandoff, CAATPolicyMixin, record_tactile_state
 from lerobot_caat.core.tactile_tokenizer import CAATModule
+from lerobot_caat.core.token_packing import TokenRows, row_self_attention
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
 
 
@@ -45,6 +50,39 @@ class Readout:
     scales: list[Tensor] | None = None
     # When set, each layer appends its (B, Lq, Lk) head-averaged attention weights.
     weights: list[Tensor] | None = None
+
+
+def encoder_layer_on_rows(layer: ACTEncoderLayer, x: Tensor, pos_embed: Tensor, rows: TokenRows) -> Tensor:
+    """LeRobot 0.6.1's ``ACTEncoderLayer.forward`` (lerobot/policies/act/modeling_act.py) on the (N, D) real
+    tokens ``x`` of a padded batch, with their (N, D) positions; changed: the self-attention is
+    :func:`row_self_attention` (the padding masked as keys). Every other step is per token."""
+    skip = x
+    if layer.pre_norm:
+        x = layer.norm1(x)
+    x = row_self_attention(layer.self_attn, x, x + pos_embed, rows)
+    x = skip + layer.dropout1(x)
+    if layer.pre_norm:
+        skip = x
+        x = layer.norm2(x)
+    else:
+        x = layer.norm1(x)
+        skip = x
+    x = layer.linear2(layer.dropout(layer.activation(layer.linear1(x))))
+    x = skip + layer.dropout2(x)
+    if not layer.pre_norm:
+        x = layer.norm2(x)
+    return x
+
+
+def encode_real_tokens(encoder: ACTEncoder, x: Tensor, pos_embed: Tensor, key_padding_mask: Tensor) -> Tensor:
+    """``encoder(x, pos_embed, key_padding_mask)`` computed on the unmasked tokens only: (L, B, D) -> (L, B, D)
+    with zeros at the masked positions (they are keys nowhere, so nothing reads them)."""
+    rows = TokenRows.from_padding(key_padding_mask)
+    h = rows.gather(x.transpose(0, 1))
+    pos = rows.gather(pos_embed.expand_as(x).transpose(0, 1))
+    for layer in encoder.layers:
+        h = encoder_layer_on_rows(layer, h, pos, rows)
+    return rows.scatter(encoder.norm(h)).transpose(0, 1)
 
 
 class CAATACTDecoderLayer(ACTDecoderLayer):
@@ -185,7 +223,11 @@ class CAATACT(ACT):
         if ignored is not None:
             visible = ignored.new_zeros(ignored.shape[0], n_proprio + n_cam)
             key_padding_mask = torch.cat([visible, ignored], dim=1)
-        encoder_out = self.encoder(encoder_in, pos_embed=pos_embed, key_padding_mask=key_padding_mask)
+        if key_padding_mask is not None and self.config.pack_kept_tactile_tokens:
+            # Packed with padding: per-token layers skip the padding (same result, cost of the real tokens).
+            encoder_out = encode_real_tokens(self.encoder, encoder_in, pos_embed, key_padding_mask)
+        else:
+            encoder_out = self.encoder(encoder_in, pos_embed=pos_embed, key_padding_mask=key_padding_mask)
         decoder_out = self._decode(encoder_out, pos_embed, layout, key_padding_mask, tokens)
         actions = self.action_head(decoder_out.transpose(0, 1))
         return actions, (mu, log_sigma_x2)
