@@ -11,6 +11,7 @@ from collections.abc import Callable
 
 import torch
 from torch import Tensor
+from tqdm import tqdm
 
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.pretrain.data import TactileFrames
@@ -23,12 +24,16 @@ def encode_all(
     prepare: Callable[[Tensor], Tensor],
     batch_size: int = 256,
     device: str | torch.device = "cpu",
+    desc: str = "encoding tactile frames",
 ) -> Tensor:
-    """(N, S, C, H, W) uint8 frames -> (N, S, T, D) encoder tokens (``encode``: (n, C, H, W) -> (n, T, D))."""
+    """(N, S, C, H, W) uint8 frames -> (N, S, T, D) encoder tokens (``encode``: (n, C, H, W) -> (n, T, D)).
+
+    With a progress bar: at the paper's scale (ViT-S/8 on 256x256) every frame of a collection takes hours
+    on a CPU."""
     out = []
     n, s = frames.shape[:2]
     flat = frames.flatten(0, 1)
-    for i in range(0, flat.shape[0], batch_size):
+    for i in tqdm(range(0, flat.shape[0], batch_size), desc=desc, unit="batch", leave=False):
         out.append(encode(prepare(flat[i : i + batch_size].to(device))).float().cpu())
     tokens = torch.cat(out)
     return tokens.reshape(n, s, *tokens.shape[1:])

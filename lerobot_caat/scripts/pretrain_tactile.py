@@ -180,8 +180,9 @@ def evaluate_encoder(cfg: PretrainTactileConfig, folder: Path, data: TactileFram
     device = resolve_device(cfg.device)
     encoder = TactileEncoder(cfg.policy_config(folder), data.frames.shape[2]).to(device).eval()
     prepare = _prepare(cfg, device)
-    tokens = encode_all(encoder, data.frames, prepare, device=device)
-    references = encode_all(encoder, data.references, prepare, device=device)[data.episode]
+    tokens = encode_all(encoder, data.frames, prepare, device=device, desc="evaluating: encoding frames")
+    references = encode_all(encoder, data.references, prepare, device=device, desc="evaluating: references")
+    references = references[data.episode]
     return token_report(tokens, references, data, cfg.mask_threshold, cfg.probe_action_index)
 
 
