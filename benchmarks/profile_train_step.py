@@ -75,6 +75,19 @@ def main() -> None:
 
         caat.tokenize = timed_tokenize
 
+        # A packed batch with padding runs the encoder's layers on its real tokens (not through its forward).
+        from lerobot_caat.policies.caat_act import modeling_caat_act
+
+        encode_real_tokens = modeling_caat_act.encode_real_tokens
+
+        def timed_encode_real_tokens(*args):
+            start = time.perf_counter()
+            out = encode_real_tokens(*args)
+            forward_time["transformer encoder"] += time.perf_counter() - start
+            return out
+
+        modeling_caat_act.encode_real_tokens = timed_encode_real_tokens
+
     samples: dict[str, list[float]] = defaultdict(list)
     it = iter(loader)
     for step in range(args.warmup + args.steps):
