@@ -14,7 +14,7 @@ from caat_test_utils import TACTILE_KEYS, TACTILE_SIZE
 from test_caat_act import make_batch as act_batch
 from test_caat_act import make_policy as act_policy
 
-from lerobot_caat.core.constants import reference_key
+from lerobot_caat.core.constants import ModalityGroup, reference_key
 from lerobot_caat.core.token_packing import pack_kept_tokens, tactile_sequence
 
 # float32 comparisons (predicted actions; diffusion and pi0 training).
@@ -186,6 +186,7 @@ def test_act_encoder_on_real_tokens_equals_the_padded_encoder(pre_norm):
     with the key padding mask: the same outputs at every real position and the same gradients, in float64."""
     from lerobot.policies.act.modeling_act import ACTEncoder
 
+    from lerobot_caat.core.token_packing import TokenRows
     from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
     from lerobot_caat.policies.caat_act.modeling_caat_act import encode_real_tokens
 
@@ -203,7 +204,12 @@ def test_act_encoder_on_real_tokens_equals_the_padded_encoder(pre_norm):
     for run in (encode_real_tokens, None):
         encoder.zero_grad()
         x.grad = None
-        out = encoder(x, pos, key_padding_mask=padding) if run is None else run(encoder, x, pos, padding)
+        if run is None:
+            out = encoder(x, pos, key_padding_mask=padding)
+        else:
+            rows = TokenRows.from_padding(padding)
+            batch_first = (x.transpose(0, 1), pos.expand_as(x).transpose(0, 1))
+            out = rows.scatter(run(encoder, *(rows.gather(t) for t in batch_first), rows)).transpose(0, 1)
         real = out.transpose(0, 1)[~padding]  # (N, D), the rows anything reads
         (real * torch.linspace(-1, 1, real.numel(), dtype=torch.float64).view_as(real)).sum().backward()
         outputs.append(real.detach())
@@ -216,15 +222,22 @@ def test_act_encoder_on_real_tokens_equals_the_padded_encoder(pre_norm):
 
 
 def test_caat_act_training_runs_the_encoder_on_real_tokens_when_packed(monkeypatch):
-    """The packed path with padding is the real-token encoder (so the equality tests above cover it)."""
+    """The packed path with padding is the real-token encoder and readout (so the equality tests above cover
+    it), and its recorded weights put nothing on the padding."""
     from lerobot_caat.policies.caat_act import modeling_caat_act
 
     calls = []
     real = modeling_caat_act.encode_real_tokens
     monkeypatch.setattr(modeling_caat_act, "encode_real_tokens", lambda *a: calls.append(1) or real(*a))
-    policy = act_policy(fusion="caat", reference_mode="key", reference_keys=["ref_l", "ref_r"])
+    policy = act_policy(fusion="concat", reference_mode="key", reference_keys=["ref_l", "ref_r"])
     batch = _touch(act_batch(3, references=True), "-qa")
     for pack in (False, True):
         policy.config.pack_kept_tactile_tokens = pack
-        policy.forward(dict(batch))
+        with policy.capture_attention() as rec:
+            policy.forward(dict(batch))
         assert len(calls) == int(pack)
+    tactile = rec["layout"].group_slice(ModalityGroup.TACTILE)
+    weights = rec["weights"][0]  # (B, Lq, Lk): one softmax over every key for concat
+    torch.testing.assert_close(weights.sum(-1), torch.ones_like(weights[..., 0]))
+    assert torch.count_nonzero(weights[0, :, tactile]) == 0  # sample 0 keeps no tactile token
+    assert (weights[2, :, tactile] > 0).all()  # sample 2 keeps them all (the batch's width)

@@ -115,6 +115,21 @@ class TokenRows:
         return flat.index_copy(0, self.index, rows).reshape(*self.shape, *rows.shape[1:])
 
 
+def project_rows(attn: nn.MultiheadAttention, x: Tensor, parts: str, rows: TokenRows) -> list[Tensor]:
+    """(N, D) real tokens through ``attn``'s in-projections for ``parts`` (a contiguous run of ``"qkv"``), one
+    matmul, then scattered to the padded layout: one (B, heads, L, head_dim) tensor per part (zeros at the
+    padding)."""
+    start = "qkv".find(parts)
+    if not parts or start < 0:
+        raise ValueError(f"`parts` must be a contiguous run of 'qkv', got {parts!r}.")
+    dim, heads = attn.embed_dim, attn.num_heads
+    span = slice(start * dim, (start + len(parts)) * dim)
+    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[span]
+    projected = rows.scatter(F.linear(x, attn.in_proj_weight[span], bias))  # (B, L, len(parts) * D)
+    heads_first = projected.unflatten(-1, (len(parts), heads, dim // heads)).permute(2, 0, 3, 1, 4)
+    return list(heads_first.unbind(0))
+
+
 def row_self_attention(attn: nn.MultiheadAttention, x: Tensor, qk: Tensor, rows: TokenRows) -> Tensor:
     """``attn(qk, qk, x)`` over the real tokens only, with ``attn``'s parameters.
 
@@ -123,20 +138,10 @@ def row_self_attention(attn: nn.MultiheadAttention, x: Tensor, qk: Tensor, rows:
     the attention weights in training). Args: x (N, D) values' input, qk (N, D) queries' and keys' input
     (e.g. with positions added). Returns (N, D).
     """
-    dim, heads = attn.embed_dim, attn.num_heads
-    weight, bias = attn.in_proj_weight, attn.in_proj_bias
-    q, k = F.linear(qk, weight[: 2 * dim], None if bias is None else bias[: 2 * dim]).chunk(2, dim=-1)
-    v = F.linear(x, weight[2 * dim :], None if bias is None else bias[2 * dim :])
-
-    def heads_first(t: Tensor) -> Tensor:  # (N, D) -> (B, heads, L, head_dim)
-        return rows.scatter(t).unflatten(-1, (heads, dim // heads)).transpose(1, 2)
-
+    q, k = project_rows(attn, qk, "qk", rows)
+    (v,) = project_rows(attn, x, "v", rows)
     out = F.scaled_dot_product_attention(
-        heads_first(q),
-        heads_first(k),
-        heads_first(v),
-        attn_mask=rows.allowed_keys,
-        dropout_p=attn.dropout if attn.training else 0.0,
+        q, k, v, attn_mask=rows.allowed_keys, dropout_p=attn.dropout if attn.training else 0.0
     )
     out = rows.gather(out.transpose(1, 2).flatten(2))
     return F.linear(out, attn.out_proj.weight, attn.out_proj.bias)

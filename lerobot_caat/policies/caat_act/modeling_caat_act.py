@@ -6,7 +6,8 @@ Only the units that change are overridden:
 - :class:`CAATACTDecoderLayer` (``ACTDecoderLayer`` subclass): cross-attention becomes the modality-
   partitioned readout; parameter names are unchanged, so stock ACT checkpoints load.
 - :func:`encode_real_tokens`: ACT's own encoder layers run on the real tokens of a packed batch only
-  (:class:`~lerobot_caat.core.token_packing.TokenRows`); same modules, same outputs.
+  (:class:`~lerobot_caat.core.token_packing.TokenRows`), and the decoder projects keys and values of those
+  rows only (:class:`RealMemory`); same modules, same outputs.
 Everything else (ResNet backbone, VAE, L1/KL loss, action queue, temporal ensembling, lr groups) is ACT's.
 Without tactile sensors the stock modules and code paths run unchanged.
 """
@@ -31,10 +32,16 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from torch import Tensor, nn
 
 from lerobot_caat.core.constants import ModalityGroup
-from lerobot_caat.core.fusion import ModalityLayout, group_scales, partitioned_attention
+from lerobot_caat.core.fusion import (
+    ModalityLayout,
+    attention_projections,
+    group_scales,
+    partitioned_attention,
+    projected_attention,
+)
 from lerobot_caat.core.policy_mixin import CAATHandoff, CAATPolicyMixin, record_tactile_state
 from lerobot_caat.core.tactile_tokenizer import CAATModule
-from lerobot_caat.core.token_packing import TokenRows, row_self_attention
+from lerobot_caat.core.token_packing import TokenRows, project_rows, row_self_attention
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
 
 
@@ -50,6 +57,8 @@ class Readout:
     scales: list[Tensor] | None = None
     # When set, each layer appends its (B, Lq, Lk) head-averaged attention weights.
     weights: list[Tensor] | None = None
+    # Set for a packed batch with padding: keys and values come from these rows (``encoder_out`` unused).
+    memory: RealMemory | None = None
 
 
 def encoder_layer_on_rows(layer: ACTEncoderLayer, x: Tensor, pos_embed: Tensor, rows: TokenRows) -> Tensor:
@@ -74,15 +83,24 @@ def encoder_layer_on_rows(layer: ACTEncoderLayer, x: Tensor, pos_embed: Tensor, 
     return x
 
 
-def encode_real_tokens(encoder: ACTEncoder, x: Tensor, pos_embed: Tensor, key_padding_mask: Tensor) -> Tensor:
-    """``encoder(x, pos_embed, key_padding_mask)`` computed on the unmasked tokens only: (L, B, D) -> (L, B, D)
-    with zeros at the masked positions (they are keys nowhere, so nothing reads them)."""
-    rows = TokenRows.from_padding(key_padding_mask)
-    h = rows.gather(x.transpose(0, 1))
-    pos = rows.gather(pos_embed.expand_as(x).transpose(0, 1))
+def encode_real_tokens(encoder: ACTEncoder, x: Tensor, pos_embed: Tensor, rows: TokenRows) -> Tensor:
+    """``encoder(x, pos_embed, key_padding_mask)`` on the real tokens only: (N, D) rows and their (N, D)
+    positions -> (N, D) encoder output at those tokens (the padding is a key nowhere, nothing reads it)."""
     for layer in encoder.layers:
-        h = encoder_layer_on_rows(layer, h, pos, rows)
-    return rows.scatter(encoder.norm(h)).transpose(0, 1)
+        x = encoder_layer_on_rows(layer, x, pos_embed, rows)
+    return encoder.norm(x)
+
+
+@dataclass
+class RealMemory:
+    """The encoder memory of a packed batch as its real tokens: the readout projects keys and values of
+    these rows only."""
+
+    rows: TokenRows
+    # (N, D) encoder output at the real tokens.
+    values: Tensor
+    # (N, D) the same plus their positions (the readout's keys).
+    keys: Tensor
 
 
 class CAATACTDecoderLayer(ACTDecoderLayer):
@@ -114,7 +132,9 @@ class CAATACTDecoderLayer(ACTDecoderLayer):
         query = self.maybe_add_pos_embed(x, decoder_pos_embed)
         key = self.maybe_add_pos_embed(encoder_out, encoder_pos_embed)
         record = readout is not None and readout.weights is not None
-        if readout is not None and readout.fusion == "caat":
+        if readout is not None and readout.memory is not None:
+            x, weights = self._read_real_memory(query, readout, record)
+        elif readout is not None and readout.fusion == "caat":
             x, weights = partitioned_attention(
                 self.multihead_attn,
                 query,
@@ -145,6 +165,29 @@ class CAATACTDecoderLayer(ACTDecoderLayer):
         if not self.pre_norm:
             x = self.norm3(x)
         return x
+
+    def _read_real_memory(
+        self, query: Tensor, readout: Readout, record: bool
+    ) -> tuple[Tensor, Tensor | None]:
+        """The cross-attention of ``readout.fusion`` with keys and values projected on the real memory rows
+        only (the same attention: the padding is masked as keys either way). (Lq, B, D) -> (Lq, B, D)."""
+        memory, attn = readout.memory, self.multihead_attn
+        (q,) = attention_projections(attn, query.transpose(0, 1), "q")
+        (k,) = project_rows(attn, memory.keys, "k", memory.rows)
+        (v,) = project_rows(attn, memory.values, "v", memory.rows)
+        partitioned = readout.fusion == "caat"
+        out, weights = projected_attention(
+            attn,
+            q,
+            k,
+            v,
+            readout.layout if partitioned else None,
+            readout.scales if partitioned else None,
+            key_padding_mask=readout.key_padding_mask,
+            need_weights=record,
+            masked_groups=(ModalityGroup.TACTILE,) if partitioned else None,
+        )
+        return out.transpose(0, 1), weights
 
 
 class CAATACTDecoder(ACTDecoder):
@@ -223,12 +266,18 @@ class CAATACT(ACT):
         if ignored is not None:
             visible = ignored.new_zeros(ignored.shape[0], n_proprio + n_cam)
             key_padding_mask = torch.cat([visible, ignored], dim=1)
+        memory = None
         if key_padding_mask is not None and self.config.pack_kept_tactile_tokens:
-            # Packed with padding: per-token layers skip the padding (same result, cost of the real tokens).
-            encoder_out = encode_real_tokens(self.encoder, encoder_in, pos_embed, key_padding_mask)
+            # Packed with padding: every per-token layer skips the padding (same result, cost of the real
+            # tokens); the padded encoder output is only a shape for the decoder then.
+            rows = TokenRows.from_padding(key_padding_mask)
+            pos_rows = rows.gather(pos_embed.expand_as(encoder_in).transpose(0, 1))
+            values = encode_real_tokens(self.encoder, rows.gather(encoder_in.transpose(0, 1)), pos_rows, rows)
+            memory = RealMemory(rows, values, values + pos_rows)
+            encoder_out = rows.scatter(values).transpose(0, 1)
         else:
             encoder_out = self.encoder(encoder_in, pos_embed=pos_embed, key_padding_mask=key_padding_mask)
-        decoder_out = self._decode(encoder_out, pos_embed, layout, key_padding_mask, tokens)
+        decoder_out = self._decode(encoder_out, pos_embed, layout, key_padding_mask, tokens, memory)
         actions = self.action_head(decoder_out.transpose(0, 1))
         return actions, (mu, log_sigma_x2)
 
@@ -262,9 +311,10 @@ class CAATACT(ACT):
         layout: ModalityLayout,
         key_padding_mask: Tensor | None,
         tokens,
+        memory: RealMemory | None = None,
     ) -> Tensor:
         """ACT's decoder, every layer reading the memory through the readout of ``fusion``."""
-        readout = Readout(self.config.fusion, layout, key_padding_mask)
+        readout = Readout(self.config.fusion, layout, key_padding_mask, memory=memory)
         if self.config.fusion == "caat":
             gamma_v, gamma_tau = self.caat.scaling(tokens.contact)
             readout.scales = group_scales(layout, gamma_v, gamma_tau)
