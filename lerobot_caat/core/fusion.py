@@ -100,6 +100,16 @@ def group_scales(layout: ModalityLayout, gamma_v: Tensor, gamma_tau: Tensor) -> 
     return scales_for([g for g, _, _ in layout.groups], gamma_v, gamma_tau)
 
 
+def in_projection(attn: nn.MultiheadAttention, parts: str) -> tuple[Tensor, Tensor | None]:
+    """The weight rows and bias of ``attn``'s packed in-projection for ``parts``, a contiguous run of
+    ``"qkv"`` (``"q"``, ``"kv"``, ``"qkv"``, ...): one matmul projects all of them."""
+    start = "qkv".find(parts)
+    if not parts or start < 0:
+        raise ValueError(f"`parts` must be a contiguous run of 'qkv', got {parts!r}.")
+    span = slice(start * attn.embed_dim, (start + len(parts)) * attn.embed_dim)
+    return attn.in_proj_weight[span], None if attn.in_proj_bias is None else attn.in_proj_bias[span]
+
+
 def attention_projections(attn: nn.MultiheadAttention, x: Tensor, parts: str) -> list[Tensor]:
     """Batch-first ``x`` (B, L, D) through ``attn``'s in-projections, one matmul for all ``parts``.
 
@@ -107,15 +117,12 @@ def attention_projections(attn: nn.MultiheadAttention, x: Tensor, parts: str) ->
     (B, heads, L, head_dim) tensor per part. Keys and values projected once can be reused by many queries
     (the prefix cache of ``caat_diffusion``'s denoising loop).
     """
-    start = "qkv".find(parts)
-    if not parts or start < 0:
-        raise ValueError(f"`parts` must be a contiguous run of 'qkv', got {parts!r}.")
-    dim, heads = attn.embed_dim, attn.num_heads
-    rows = slice(start * dim, (start + len(parts)) * dim)
-    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[rows]
-    projected = F.linear(x, attn.in_proj_weight[rows], bias)
+    heads = attn.num_heads
+    projected = F.linear(x, *in_projection(attn, parts))
     bsz, length = x.shape[:2]
-    heads_first = projected.reshape(bsz, length, len(parts), heads, dim // heads).permute(2, 0, 3, 1, 4)
+    heads_first = projected.reshape(bsz, length, len(parts), heads, attn.embed_dim // heads).permute(
+        2, 0, 3, 1, 4
+    )
     return list(heads_first.unbind(0))
 
 

@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
+from lerobot_caat.core.fusion import in_projection
+
 
 @dataclass
 class PackedTokens:
@@ -119,14 +121,9 @@ def project_rows(attn: nn.MultiheadAttention, x: Tensor, parts: str, rows: Token
     """(N, D) real tokens through ``attn``'s in-projections for ``parts`` (a contiguous run of ``"qkv"``), one
     matmul, then scattered to the padded layout: one (B, heads, L, head_dim) tensor per part (zeros at the
     padding)."""
-    start = "qkv".find(parts)
-    if not parts or start < 0:
-        raise ValueError(f"`parts` must be a contiguous run of 'qkv', got {parts!r}.")
-    dim, heads = attn.embed_dim, attn.num_heads
-    span = slice(start * dim, (start + len(parts)) * dim)
-    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[span]
-    projected = rows.scatter(F.linear(x, attn.in_proj_weight[span], bias))  # (B, L, len(parts) * D)
-    heads_first = projected.unflatten(-1, (len(parts), heads, dim // heads)).permute(2, 0, 3, 1, 4)
+    heads = attn.num_heads
+    projected = rows.scatter(F.linear(x, *in_projection(attn, parts)))  # (B, L, len(parts) * D)
+    heads_first = projected.unflatten(-1, (len(parts), heads, attn.embed_dim // heads)).permute(2, 0, 3, 1, 4)
     return list(heads_first.unbind(0))
 
 
