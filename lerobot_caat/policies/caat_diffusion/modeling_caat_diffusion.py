@@ -62,7 +62,7 @@ from lerobot_caat.core.fusion import (
 )
 from lerobot_caat.core.policy_mixin import CAATHandoff, CAATPolicyMixin, TactileInputs, record_tactile_state
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens, sincos_2d
-from lerobot_caat.core.token_packing import tactile_sequence
+from lerobot_caat.core.token_packing import TokenRows, project_rows, tactile_sequence
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig
 
 
@@ -172,6 +172,15 @@ class DenoiserLayer(FeedForwardBlock):
         q, k, v = attention_projections(self.self_attn, self.norm1(prefix), "qkv")
         return (k, v), self.residual(prefix, self._attend(q, k, v, key_padding_mask))
 
+    def forward_prefix_rows(
+        self, prefix: Tensor, rows: TokenRows, key_padding_mask: Tensor
+    ) -> tuple[tuple[Tensor, Tensor], Tensor]:
+        """:meth:`forward_prefix` on the (N, D) real tokens of a packed batch: projections and feed-forward
+        run on the rows only; keys/values come back in the padded layout (zeros at the padding, which is
+        masked as keys), the next prefix as (N, D) rows."""
+        q, k, v = project_rows(self.self_attn, self.norm1(prefix), "qkv", rows)
+        return (k, v), self.residual(prefix, rows.gather(self._attend(q, k, v, key_padding_mask)))
+
     def forward_suffix(
         self, suffix: Tensor, prefix_kv: tuple[Tensor, Tensor], key_padding_mask: Tensor | None
     ) -> Tensor:
@@ -251,9 +260,19 @@ class TransformerDenoiser(nn.Module):
         """Per-layer observation keys/values and the readout's memory keys/values (cached on ``ctx``)."""
         if ctx.prefix_cache is not None and self.config.cache_observation_tokens:
             return ctx.prefix_cache
-        layer_kv, prefix = [], ctx.tokens
+        layer_kv, prefix, mask = [], ctx.tokens, ctx.key_padding_mask
+        if mask is not None and self.config.pack_kept_tactile_tokens:
+            # Packed with padding: per-token layers skip the padding (same result, cost of the real tokens).
+            rows = TokenRows.from_padding(mask)
+            prefix = rows.gather(prefix)
+            for layer in self.layers:
+                kv, prefix = layer.forward_prefix_rows(prefix, rows, mask)
+                layer_kv.append(kv)
+            memory_kv = project_rows(self.readout.multihead_attn, self.norm_memory(prefix), "kv", rows)
+            ctx.prefix_cache = PrefixCache(layer_kv, tuple(memory_kv))
+            return ctx.prefix_cache
         for layer in self.layers:
-            kv, prefix = layer.forward_prefix(prefix, ctx.key_padding_mask)
+            kv, prefix = layer.forward_prefix(prefix, mask)
             layer_kv.append(kv)
         ctx.prefix_cache = PrefixCache(layer_kv, self.readout.project_keys(self.norm_memory(prefix)))
         return ctx.prefix_cache
