@@ -445,11 +445,47 @@ def test_tactile_sensors_with_different_channel_counts():
         ("masked_tactile_tokens", "remove", "`masked_tactile_tokens` must be one of"),
         ("mask_threshold", 1.5, "mask_threshold"),
         ("tactile_image_size", (30, 30), "divisible"),
+        ("optimizer_lr_fusion_scalars", 0.0, "`optimizer_lr_fusion_scalars` must be > 0"),
     ],
 )
 def test_bad_config_values_are_named(field, value, message):
     with pytest.raises(ValueError, match=message):
         make_policy(**{field: value})
+
+
+@pytest.mark.parametrize(("fusion", "scaling"), [("gate", "numerical"), ("caat", "learnable")])
+def test_fusion_scalars_get_their_own_learning_rate(fusion, scaling):
+    """With `optimizer_lr_fusion_scalars` the gate's / learnable gammas' logits train at that rate in LeRobot's
+    own optimizer; every other parameter keeps ACT's groups (the backbone at its own rate), each once."""
+    stock = make_policy(fusion=fusion, scaling=scaling)
+    assert stock.get_optim_params() == ACTPolicy.get_optim_params(stock)  # unset: ACT's groups untouched
+    policy = make_policy(
+        fusion=fusion, scaling=scaling, optimizer_lr_fusion_scalars=0.05, optimizer_lr_backbone=2e-5
+    )
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    scalars = policy.model.caat.fusion_scalars()
+    assert len(scalars) == 1 and scalars[0].numel() == (1 if fusion == "gate" else 2)
+    by_param = {}
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            assert id(p) not in by_param, "a parameter is in two groups"
+            by_param[id(p)] = group["lr"]
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+    assert len(by_param) == len(trainable)
+    assert by_param[id(scalars[0])] == 0.05
+    assert by_param[id(policy.model.backbone.conv1.weight)] == 2e-5
+    assert by_param[id(policy.model.caat.proj.weight)] == policy.config.optimizer_lr
+    # Adam's first step moves each scalar by its learning rate (|m / sqrt(v)| = 1), whatever the gradient size.
+    before = scalars[0].detach().clone()
+    policy.train()
+    loss, _ = policy.forward(make_batch(references=True))
+    loss.backward()
+    optimizer.step()
+    moved = (scalars[0].detach() - before).abs()
+    reached = scalars[0].grad != 0  # a learnable logit of a contact state the batch lacks gets no gradient
+    assert reached.any()
+    torch.testing.assert_close(moved[reached], torch.full_like(moved[reached], 0.05), rtol=1e-3, atol=0.0)
+    assert (moved[~reached] < 1e-5).all()  # weight decay only
 
 
 def test_fewer_sensors_than_the_checkpoint_was_trained_with():

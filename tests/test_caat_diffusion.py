@@ -365,3 +365,16 @@ def test_config_validation():
         tiny_config(inference_scheduler_type="Euler")
     with pytest.raises(ValueError, match="fusion"):
         tiny_config(fusion="sum")
+
+
+def test_fusion_scalars_get_their_own_learning_rate():
+    """Diffusion Policy hands LeRobot a flat parameter iterator: with `optimizer_lr_fusion_scalars` it becomes
+    two groups, the gate's logit alone at that rate, every other parameter once at the optimizer's."""
+    torch.manual_seed(0)
+    policy = CAATDiffusionPolicy(tiny_config(fusion="gate", optimizer_lr_fusion_scalars=0.05))
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    rest, scalars = optimizer.param_groups
+    gate_logit = policy.model.caat.gate.gate_logit
+    assert scalars["params"] == [gate_logit] and scalars["lr"] == 0.05
+    assert rest["lr"] == policy.config.optimizer_lr and all(p is not gate_logit for p in rest["params"])
+    assert len(rest["params"]) + 1 == len(list(policy.diffusion.parameters()))

@@ -186,6 +186,16 @@ def test_caat_learning_rate_param_group(tokenizer):
     policy = CAATPI0Policy(tiny_caat_config(tokenizer, optimizer_lr_caat=1e-3))
     groups = policy.get_optim_params()
     assert groups[1]["lr"] == 1e-3 and len(groups[1]["params"]) == len(caat_param_names(policy))
+    # The fusion's scalars (here the learnable gammas' logits) in a group of their own, out of the CAAT group.
+    config = tiny_caat_config(
+        tokenizer, optimizer_lr_caat=1e-3, scaling="learnable", optimizer_lr_fusion_scalars=0.05
+    )
+    policy = CAATPI0Policy(config)
+    groups = policy.get_optim_params()
+    logits = policy.model.caat.scaling.gate_logits
+    assert groups[-1] == {"params": [logits], "lr": 0.05}
+    assert len(groups[1]["params"]) == len(caat_param_names(policy)) - 1
+    assert all(p is not logits for g in groups[:-1] for p in g["params"])
 
 
 @pytest.mark.parametrize("preset", ["caat_pi0_paper.json", "caat_pi0_cpu.json"])

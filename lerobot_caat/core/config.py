@@ -159,6 +159,10 @@ class CAATConfig:
     gamma_no_contact: tuple[float, float] = (0.7, 0.3)
     # (gamma_v, gamma_tau) during contact (z=1).
     gamma_contact: tuple[float, float] = (0.3, 0.7)
+    # Learning rate of the fusion's scalars (the gate's logit, the learnable gammas' logits); None: the
+    # optimizer's. An Adam step moves a scalar by about one learning rate, so at 1e-4 they stay near their
+    # initial values for thousands of steps (measured: docs/results.md, "Full grid").
+    optimizer_lr_fusion_scalars: float | None = None
 
     def validate_caat(self) -> None:
         """Check the CAAT fields on their own (called from the backbone config's ``__post_init__``)."""
@@ -168,6 +172,11 @@ class CAATConfig:
         _check_choice("tactile_encoder", self.tactile_encoder, TACTILE_ENCODERS)
         _check_choice("tactile_normalization", self.tactile_normalization, TACTILE_NORMALIZATIONS)
         _check_choice("masked_tactile_tokens", self.masked_tactile_tokens, MASKED_TOKEN_FORMS)
+        if self.optimizer_lr_fusion_scalars is not None and not self.optimizer_lr_fusion_scalars > 0:
+            raise ValueError(
+                f"`optimizer_lr_fusion_scalars` must be > 0 (or None: the optimizer's), got "
+                f"{self.optimizer_lr_fusion_scalars}."
+            )
         if not 0.0 <= self.contact_threshold <= 1.0:
             raise ValueError(f"`contact_threshold` must be in [0, 1], got {self.contact_threshold}.")
         if not -1.0 <= self.mask_threshold <= 1.0:

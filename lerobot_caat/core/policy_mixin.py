@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import torch
@@ -267,6 +267,29 @@ class CAATPolicyMixin:
         handoff.inputs = self.adapt_tactile_inputs(self.gather_tactile(batch))
         handoff.record = self.last_attention if self.record_attention else None
         return handoff
+
+    # ------------------------------------------------------------------------------------------
+    # Optimisation
+    # ------------------------------------------------------------------------------------------
+    def get_optim_params(self) -> Iterable | list[dict]:
+        """The backbone's parameter groups, the fusion's scalars in their own (:meth:`with_fusion_scalar_group`)."""
+        return self.with_fusion_scalar_group(super().get_optim_params())
+
+    def with_fusion_scalar_group(self, groups: Iterable) -> Iterable | list[dict]:
+        """``groups`` (parameters, or LeRobot's list of parameter-group dicts) with the fusion's scalars moved
+        to a group of their own at ``optimizer_lr_fusion_scalars``; unchanged when that is None."""
+        lr = getattr(self.config, "optimizer_lr_fusion_scalars", None)
+        if lr is None or not self.config.has_tactile:
+            return groups
+        scalars = [p for p in self.model.caat.fusion_scalars() if p.requires_grad]
+        if not scalars:
+            return groups
+        groups = list(groups)
+        if groups and not isinstance(groups[0], dict):
+            groups = [{"params": groups}]
+        moved = {id(p) for p in scalars}
+        kept = [{**g, "params": [p for p in g["params"] if id(p) not in moved]} for g in groups]
+        return [*kept, {"params": scalars, "lr": lr}]
 
     # ------------------------------------------------------------------------------------------
     # Loss and logging

@@ -90,6 +90,13 @@ class CAATModule(nn.Module):
         # Training with cache_tactile_features: the frozen path's outputs per dataset frame.
         self.feature_cache = FrameFeatureCache()
 
+    def fusion_scalars(self) -> list[nn.Parameter]:
+        """The fusion's scalar parameters: the gate's logit (fusion="gate"), the learnable gammas' logits."""
+        scalars = [] if self.gate is None else [self.gate.gate_logit]
+        if self.scaling.mode == "learnable":
+            scalars.append(self.scaling.gate_logits)
+        return scalars
+
     def _load_contact_detector(self) -> None:
         config = self.config
         expected = {

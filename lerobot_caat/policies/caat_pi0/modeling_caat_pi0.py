@@ -613,11 +613,12 @@ class CAATPI0Policy(CAATPolicyMixin, PI0Policy):
     # --- optimisation / PEFT ------------------------------------------------------------------
     def get_optim_params(self) -> dict | list[dict]:
         if self.config.optimizer_lr_caat is None or not self.config.has_tactile:
-            return self.parameters()
+            return self.with_fusion_scalar_group(self.parameters())
         caat, other = [], []
         for name, param in self.named_parameters():
             (caat if f".{CAAT_MODULE_NAME}." in f".{name}" else other).append(param)
-        return [{"params": other}, {"params": caat, "lr": self.config.optimizer_lr_caat}]
+        groups = [{"params": other}, {"params": caat, "lr": self.config.optimizer_lr_caat}]
+        return self.with_fusion_scalar_group(groups)
 
     def _get_default_peft_targets(self) -> dict[str, Any]:
         """pi0's LoRA targets; the new CAAT modules are trained fully (PEFT ``modules_to_save``)."""
