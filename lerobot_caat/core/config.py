@@ -127,10 +127,11 @@ class CAATConfig:
     # Marker sets and vectors (no image to encode twice): a token (one marker; one vector) is kept when some
     # channel moved at least this fraction of its `tactile_value_range` from the reference; else masked.
     tactile_change_threshold: float = 0.05
-    # With "drop": carry only the kept tactile tokens (each batch padded to its largest kept count, and
-    # caat_act's encoder layers skip that padding), so encoder and readout cost scale with the keep ratio.
-    # Exact: dropped tokens are no attention keys, nothing depends on them. False keeps them in place as
-    # ignored keys (same outputs; for comparison and benchmarks).
+    # With "drop": carry only the kept tactile tokens (each batch padded to its largest kept count; the
+    # per-token layers of caat_act's encoder and readout and caat_diffusion's prefix skip that padding), so
+    # encoder and readout cost scale with the keep ratio. Exact: dropped tokens are no attention keys,
+    # nothing depends on them. False keeps them in place as ignored keys (same outputs; for comparison and
+    # benchmarks).
     pack_kept_tactile_tokens: bool = True
 
     # --- Contact detector ---

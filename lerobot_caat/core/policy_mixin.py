@@ -278,7 +278,7 @@ class CAATPolicyMixin:
     def with_fusion_scalar_group(self, groups: Iterable) -> Iterable | list[dict]:
         """``groups`` (parameters, or LeRobot's list of parameter-group dicts) with the fusion's scalars moved
         to a group of their own at ``optimizer_lr_fusion_scalars``; unchanged when that is None."""
-        lr = getattr(self.config, "optimizer_lr_fusion_scalars", None)
+        lr = self.config.optimizer_lr_fusion_scalars
         if lr is None or not self.config.has_tactile:
             return groups
         scalars = [p for p in self.model.caat.fusion_scalars() if p.requires_grad]

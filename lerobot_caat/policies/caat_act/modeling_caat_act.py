@@ -130,9 +130,11 @@ class CAATACTDecoderLayer(ACTDecoderLayer):
             x = self.norm1(x)
             skip = x
         query = self.maybe_add_pos_embed(x, decoder_pos_embed)
-        key = self.maybe_add_pos_embed(encoder_out, encoder_pos_embed)
+        real_memory = readout is not None and readout.memory is not None
+        # The real-memory readout projects its own keys (memory.keys): no padded keys to build then.
+        key = None if real_memory else self.maybe_add_pos_embed(encoder_out, encoder_pos_embed)
         record = readout is not None and readout.weights is not None
-        if readout is not None and readout.memory is not None:
+        if real_memory:
             x, weights = self._read_real_memory(query, readout, record)
         elif readout is not None and readout.fusion == "caat":
             x, weights = partitioned_attention(
