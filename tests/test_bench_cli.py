@@ -195,6 +195,43 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     assert [e["seed"] for e in curved["checkpoints"]["2"]["episodes"]] == list(range(100_000, 100_004))
     assert (figures / "learning_curve.png").stat().st_size > 1000
 
+    # A shorter grid of the same cells evaluates this grid's runs instead of training them again
+    # (`train_runs_from`): no learning-rate schedule, so checkpoint 2 of the 4-step run is the 2-step run.
+    from lerobot_caat.bench.grid import Cell, GridConfig
+    from lerobot_caat.bench.run import GridRunner
+
+    short = {**json.loads(grid.read_text()), "name": "tiny_short", "steps": 2, "train_runs_from": ["tiny"]}
+    short_grid = tmp_path / "grid_short.json"
+    short_grid.write_text(json.dumps(short))
+    capsys.readouterr()
+    bench([f"--config={short_grid}", "--dry_run"])
+    assert capsys.readouterr().out.count("(evaluates grid tiny's training run)") == 2
+    bench([f"--config={short_grid}", "--only", "camera_only"])
+    reused = json.loads((tmp_path / "results" / "tiny_short" / "cells" / files[0].name).read_text())
+    assert (
+        reused["trained_by"]["grid"] == "tiny"
+        and reused["trained_by"]["train_command"] == camera["train_command"]
+    )
+    assert reused["timings"]["train_s"] == 0 and reused["ranked_checkpoints"] == ["2"]
+    assert "--steps=2" in reused["train_command"] and reused["config"]["steps"] == 2
+    assert [e["seed"] for e in reused["checkpoints"]["2"]["episodes"]] == list(range(100_000, 100_004))
+    assert [e["success"] for e in reused["checkpoints"]["2"]["episodes"]] == [
+        e["success"] for e in curved["checkpoints"]["2"]["episodes"]
+    ]
+    assert not (tmp_path / "work" / "train" / "tiny_short" / files[0].stem).exists()  # nothing trained
+    cell = Cell("LiftBottle-v0", "camera_only", 2, 5)
+    # Not this cell's run: another setting, a run shorter than the budget, a learning-rate schedule.
+    for changes in ({"policy_overrides": {**short["policy_overrides"], "optimizer_lr": 3e-4}}, {"steps": 6}):
+        other = tmp_path / "grid_other.json"
+        other.write_text(json.dumps({**short, "name": "tiny_other", **changes}))
+        assert GridRunner(GridConfig.from_json(other)).reusable_run(cell) is None, changes
+    config = tmp_path / "work" / "train" / "tiny" / files[0].stem / "checkpoints" / "000002"
+    config = config / "pretrained_model" / "train_config.json"
+    scheduled = json.loads(config.read_text())
+    scheduled["scheduler"] = {"type": "cosine_decay_with_warmup", "num_decay_steps": 4}
+    config.write_text(json.dumps(scheduled))
+    assert GridRunner(GridConfig.from_json(short_grid)).reusable_run(cell) is None
+
     # A grid that changes one setting is paired against this one (`compare_to`): same cells, same seeds.
     other = json.loads(grid.read_text())
     other.update(name="tiny_zero", compare_to=["tiny"])

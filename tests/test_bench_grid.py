@@ -74,10 +74,40 @@ def test_grid_cells_cover_tasks_methods_budgets_seeds(tmp_path):
     assert len(cells) == 1 * 2 * 2 * 2
     assert len({c.cell_id for c in cells}) == len(cells)
     assert cells[0].demos == 10  # largest budget first
-    assert grid.checkpoint_steps() == [10, 20]
+    assert grid.checkpoint_steps("LiftBottle-v0") == [10, 20]
     assert [c.uses_tactile for c in cells[:2]] == [False, True]
-    assert grid.signature_hash() == GridConfig.from_json(_grid(tmp_path)).signature_hash()
-    assert grid.signature_hash() != GridConfig.from_json(_grid(tmp_path, steps=30)).signature_hash()
+    lift = grid.signature_hash("LiftBottle-v0")
+    assert lift == GridConfig.from_json(_grid(tmp_path)).signature_hash("LiftBottle-v0")
+    assert lift != GridConfig.from_json(_grid(tmp_path, steps=30)).signature_hash("LiftBottle-v0")
+
+
+def test_task_steps_give_one_task_its_own_budget_and_leave_the_others_settings_unchanged(tmp_path):
+    plain = GridConfig.from_json(_grid(tmp_path))
+    both = {"tasks": ["LiftBottle-v0", "InsertTube-v0"], "policy_overrides": {"reference_mode": "image"}}
+    grid = GridConfig.from_json(_grid(tmp_path, **both, task_steps={"InsertTube-v0": 40}))
+    assert grid.checkpoint_steps("InsertTube-v0") == [10, 20, 30, 40]
+    assert grid.checkpoint_steps("LiftBottle-v0") == [10, 20]
+    assert grid.training_signature("InsertTube-v0")["steps"] == 40
+    # Finished cells of the other tasks keep their signature (the key is not part of it).
+    same = GridConfig.from_json(_grid(tmp_path, **both))
+    assert grid.signature_hash("LiftBottle-v0") == same.signature_hash("LiftBottle-v0")
+    assert grid.signature_hash("InsertTube-v0") != same.signature_hash("InsertTube-v0")
+    assert grid.signatures() == {
+        "LiftBottle-v0": same.signature_hash("LiftBottle-v0"),
+        "InsertTube-v0": grid.signature_hash("InsertTube-v0"),
+    }
+    assert plain.signatures() == {"LiftBottle-v0": plain.signature_hash("LiftBottle-v0")}
+
+
+def test_the_main_grids_finished_cells_have_the_signature_it_computes_for_their_task(monkeypatch):
+    """Adding a key to the grid must not orphan the cells already run (the report would mark them MIXED)."""
+    monkeypatch.chdir(ROOT)
+    grid = GridConfig.from_json(ROOT / "benchmarks/grids/cpu_main.json")
+    cells = sorted((ROOT / "benchmarks/results/cpu_main/cells").glob("*.json"))
+    assert cells
+    for path in cells:
+        data = json.loads(path.read_text())
+        assert data["signature"] == grid.signature_hash(data["cell"]["task"]), path.name
 
 
 def test_every_paper_method_is_defined():
@@ -103,6 +133,16 @@ def test_every_paper_method_is_defined():
         ({"demos": [11]}, r"grid.demos=\[11\].*collect.num_episodes=10"),
         ({"train_seeds": []}, "train_seeds"),
         ({"save_freq": 7}, "save_freq=7 must divide grid.steps=20"),
+        ({"task_steps": {"InsertTube-v0": 40}}, r"task_steps: 'InsertTube-v0' is not one of grid.tasks"),
+        (
+            {"task_steps": {"LiftBottle-v0": 25}},
+            r"save_freq=10 must divide grid.task_steps\['LiftBottle-v0'\]=25",
+        ),
+        (
+            {"task_steps": {"LiftBottle-v0": 0}},
+            r"task_steps\['LiftBottle-v0'\]=0: expected a positive number",
+        ),
+        ({"train_runs_from": ["t"]}, r"train_runs_from names this grid itself \('t'\)"),
         ({"rank_checkpoints": 3}, r"rank_checkpoints=3: expected 1..2"),
         ({"eval": {"seed_start": 5}}, "eval seeds overlap the demo collection's env seeds"),
         ({"eval": {"ablations": ["blurred"]}}, "unknown ablation 'blurred'"),
@@ -272,7 +312,7 @@ def test_pool_with_adds_same_setting_cells_of_another_grid_and_leaves_out_the_re
         "signature"
     ]
 
-    report = write_report(own, pool_with=[other], signature=signature, tasks={"LiftBottle-v0"})
+    report = write_report(own, pool_with=[other], signatures={"LiftBottle-v0": signature})
     note = (
         "Including 2 cells pooled from grid `other` (same settings); 1 of its cells left out: other settings."
     )
@@ -284,8 +324,8 @@ def test_pool_with_adds_same_setting_cells_of_another_grid_and_leaves_out_the_re
     pairs = report.split("## Paired differences (same evaluation episodes")[1].split("##")[0]
     assert any("| Concat + DTM | Camera + state (no touch) | 1000 |" in line for line in pairs.splitlines())
     # Another task's grid takes none of them.
-    assert "Camera" not in write_report(own, pool_with=[other], signature=signature, tasks={"InsertTube-v0"})
-    with pytest.raises(ValueError, match="needs this grid's `signature` and `tasks`"):
+    assert "Camera" not in write_report(own, pool_with=[other], signatures={"InsertTube-v0": signature})
+    with pytest.raises(ValueError, match="needs this grid's `signatures`"):
         write_report(own, pool_with=[other])
 
 

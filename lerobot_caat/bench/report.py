@@ -258,12 +258,15 @@ def performance_table(results: Path, cells: list[CellResult]) -> list[str]:
     ]
     by_method: dict[str, list[CellResult]] = defaultdict(list)
     for c in cells:
-        if not c.data.get("train_resumed"):  # a resumed run's train_s covers only its last part
+        # A resumed run's train_s covers only its last part; a reused run (`train_runs_from`) has none.
+        if not c.data.get("train_resumed") and not c.data.get("trained_by"):
             by_method[c.data["cell"]["method"]].append(c)
     for method in method_order(by_method):
         cs = by_method[method]
-        sig = cs[0].data["config"]
-        samples = [sig["steps"] * sig["batch_size"] / c.data["timings"]["train_s"] for c in cs]
+        samples = [
+            c.data["config"]["steps"] * c.data["config"]["batch_size"] / c.data["timings"]["train_s"]
+            for c in cs
+        ]
         eval_eps = sum(
             len(r["episodes"])
             for c in cs
@@ -321,17 +324,17 @@ def comparison_table(groups: dict, baseline: Path) -> list[str]:
 
 
 def pooled_cells(
-    own: list[CellResult], others: list[Path], signature: str, tasks: set[str]
+    own: list[CellResult], others: list[Path], signatures: dict[str, str]
 ) -> tuple[list[CellResult], list[str]]:
-    """The finished cells of other grids' results folders that join this grid's: same ``signature`` (grid
-    settings), one of this grid's ``tasks`` (any budget: a data-efficiency grid gains the main grid's 100
-    demos), a cell id this grid does not have. Returns them and one line per folder saying what was taken and
-    what was left out."""
+    """The finished cells of other grids' results folders that join this grid's: one of this grid's tasks (any
+    budget: a data-efficiency grid gains the main grid's 100 demos) with that task's settings ``signatures``,
+    a cell id this grid does not have. Returns them and one line per folder saying what was taken and what
+    was left out."""
     taken, notes, ids = [], [], {c.data["cell_id"] for c in own}
     for folder in others:
         cells = load_cells(Path(folder))
-        mine = [c for c in cells if c.key[0] in tasks and c.data["cell_id"] not in ids]
-        same = [c for c in mine if c.data["signature"] == signature]
+        mine = [c for c in cells if c.key[0] in signatures and c.data["cell_id"] not in ids]
+        same = [c for c in mine if c.data["signature"] == signatures[c.key[0]]]
         taken += same
         ids |= {c.data["cell_id"] for c in same}
         other = len(mine) - len(same)
@@ -347,29 +350,34 @@ def write_report(
     figures: Path | None = None,
     compare_to: list[Path] = (),
     pool_with: list[Path] = (),
-    signature: str | None = None,
-    tasks: set[str] | None = None,
+    signatures: dict[str, str] | None = None,
 ) -> str:
     """Write ``results.md`` and ``results.csv`` (and plots) for one grid; returns the Markdown.
 
     ``compare_to``: results folders of other grids to pair against (:func:`comparison_table`).
-    ``pool_with``: results folders whose cells with this grid's ``signature`` and ``tasks`` join this grid's
-    cells (:func:`pooled_cells`).
+    ``pool_with``: results folders whose cells of this grid's tasks, each with its task's settings
+    ``signatures`` (task -> signature), join this grid's cells (:func:`pooled_cells`).
     """
     results = Path(results)
     cells = load_cells(results)
     pool_notes: list[str] = []
     if pool_with:
-        if signature is None or tasks is None:
-            raise ValueError("write_report(pool_with=...) needs this grid's `signature` and `tasks`.")
-        extra, pool_notes = pooled_cells(cells, list(pool_with), signature, tasks)
+        if signatures is None:
+            raise ValueError(
+                "write_report(pool_with=...) needs this grid's `signatures` (task -> signature)."
+            )
+        extra, pool_notes = pooled_cells(cells, list(pool_with), signatures)
         cells += extra
     if not cells:
         return f"no finished cells under {results / 'cells'}"
     groups = _group(cells)
     lines = [f"# Grid `{results.name}`", ""]
     commits = sorted({c.data["git_commit"] for c in cells})
-    signatures = sorted({c.data["signature"] for c in cells})
+    settings = sorted({c.data["signature"] for c in cells})
+    # Cells of one task must share settings; tasks may differ (a task's own step budget, `task_steps`).
+    mixed = sorted(
+        t for t in {c.key[0] for c in cells} if len({c.data["signature"] for c in cells if c.key[0] == t}) > 1
+    )
     machines = sorted(
         {
             f"{c.data['machine']['processor']} x{c.data['machine']['cpu_count']}"
@@ -380,7 +388,8 @@ def write_report(
     dates = sorted(c.data["finished"][:10] for c in cells)
     lines += [
         f"{len(cells)} cells, finished {dates[0]} .. {dates[-1]}; code {', '.join(commits)}; "
-        f"grid settings {', '.join(signatures)}{' (MIXED: cells come from different settings)' if len(signatures) > 1 else ''}; "
+        f"grid settings {', '.join(settings)}"
+        f"{f' (MIXED: cells of {mixed} come from different settings)' if mixed else ''}; "
         f"machine {', '.join(machines)}.",
         *([f"Including {'; '.join(pool_notes)}."] if pool_notes else []),
         "",
