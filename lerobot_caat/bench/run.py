@@ -401,8 +401,9 @@ class GridRunner:
 
 
 def _without_run_length(command: list[str]) -> list[str]:
-    """A lerobot-train command without the flags that only say how long it ran and where it wrote."""
-    return [a for a in command if not a.startswith(("--steps=", "--output_dir="))]
+    """A lerobot-train command without the flags that only say how long it ran and where it wrote, sorted
+    (grids may list the same policy overrides in another order)."""
+    return sorted(a for a in command if not a.startswith(("--steps=", "--output_dir=")))
 
 
 def _train_metrics(log: Path) -> list[str]:
