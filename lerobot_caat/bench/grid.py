@@ -82,6 +82,9 @@ class GridConfig:
     policy_overrides: dict[str, object] = field(default_factory=dict)  # --policy.* for every method
     env: dict[str, object] = field(default_factory=dict)  # caat_tactile env options (collection and eval)
     steps: int = 1200
+    # Steps for a task whose budget comes from its own learning curve (e.g. {"InsertTube-v0": 1800}); every
+    # other task trains `steps`. A task's cells carry its own steps in their settings signature.
+    task_steps: dict[str, int] = field(default_factory=dict)
     batch_size: int = 16
     save_freq: int = 300  # checkpoints: the learning curve and the checkpoints ranked over
     rank_checkpoints: int = 2  # success is averaged over the last this many checkpoints
@@ -95,6 +98,16 @@ class GridConfig:
     # Names of other grids under results_dir whose cells the report pairs against this grid's (same task,
     # budget and method, shared evaluation seeds): e.g. one setting changed through policy_overrides.
     compare_to: list[str] = field(default_factory=list)
+    # Names of other grids under results_dir run with the same settings (the same signature) whose finished
+    # cells of this grid's tasks and budgets join its tables and plots, never rerun from here: e.g. the DTM
+    # methods of `cpu_main` beside the no-DTM variants of `cpu_lift_variants` (the paper's Table 3).
+    pool_with: list[str] = field(default_factory=list)
+    # Names of other grids (same work_dir) whose finished training run of the same cell id this grid
+    # evaluates instead of training again, when that run is this cell's run continued: the same
+    # lerobot-train command except --steps and --output_dir, at least this cell's steps, every checkpoint this
+    # grid evaluates saved, and no learning-rate schedule (so its checkpoint S is the run trained to S).
+    # E.g. the learning-curve grid that chose the budget trained the same cells to 2400 steps.
+    train_runs_from: list[str] = field(default_factory=list)
 
     @classmethod
     def from_json(cls, path: str | Path) -> GridConfig:
@@ -123,8 +136,9 @@ class GridConfig:
                 f"grid.demos={self.demos}: every budget must be in [1, collect.num_episodes="
                 f"{self.collect.num_episodes}] (smaller budgets are subsets of one collection)."
             )
-        if self.name in self.compare_to:
-            raise ValueError(f"grid.compare_to names this grid itself ({self.name!r}).")
+        for key in ("compare_to", "pool_with", "train_runs_from"):
+            if self.name in getattr(self, key):
+                raise ValueError(f"grid.{key} names this grid itself ({self.name!r}).")
         if not self.train_seeds:
             raise ValueError("grid.train_seeds: expected at least one seed.")
         for ab in self.eval.ablations:
@@ -132,13 +146,22 @@ class GridConfig:
                 raise ValueError(f"grid.eval.ablations: unknown ablation {ab!r}; valid: {list(ABLATIONS)}.")
         if not 1 <= self.eval.ablation_episodes <= self.eval.n_episodes:
             raise ValueError("grid.eval.ablation_episodes must be in [1, eval.n_episodes].")
-        if self.save_freq < 1 or self.steps % self.save_freq:
-            raise ValueError(f"grid.save_freq={self.save_freq} must divide grid.steps={self.steps}.")
-        if not 1 <= self.rank_checkpoints <= self.steps // self.save_freq:
-            raise ValueError(
-                f"grid.rank_checkpoints={self.rank_checkpoints}: expected 1..{self.steps // self.save_freq} "
-                "(the number of checkpoints saved)."
-            )
+        for task in self.task_steps:
+            if task not in self.tasks:
+                raise ValueError(f"grid.task_steps: {task!r} is not one of grid.tasks {self.tasks}.")
+        for key, steps in (
+            ("steps", self.steps),
+            *((f"task_steps[{t!r}]", s) for t, s in self.task_steps.items()),
+        ):
+            if not isinstance(steps, int) or steps < 1:
+                raise ValueError(f"grid.{key}={steps!r}: expected a positive number of training steps.")
+            if self.save_freq < 1 or steps % self.save_freq:
+                raise ValueError(f"grid.save_freq={self.save_freq} must divide grid.{key}={steps}.")
+            if not 1 <= self.rank_checkpoints <= steps // self.save_freq:
+                raise ValueError(
+                    f"grid.rank_checkpoints={self.rank_checkpoints}: expected 1..{steps // self.save_freq} "
+                    f"(the number of checkpoints grid.{key} saves)."
+                )
         from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
 
         valid_env = set(CaatTactileEnvConfig.__dataclass_fields__) - {"task", "features", "features_map"}
@@ -195,8 +218,11 @@ class GridConfig:
             options["episode_length"] = self.eval.episode_length
         return CaatTactileEnvConfig(task=task, **options)
 
-    def checkpoint_steps(self) -> list[int]:
-        return list(range(self.save_freq, self.steps + 1, self.save_freq))
+    def steps_for(self, task: str) -> int:
+        return self.task_steps.get(task, self.steps)
+
+    def checkpoint_steps(self, task: str) -> list[int]:
+        return list(range(self.save_freq, self.steps_for(task) + 1, self.save_freq))
 
     def cells(self) -> list[Cell]:
         return [
@@ -207,15 +233,15 @@ class GridConfig:
             for method in self.methods
         ]
 
-    def training_signature(self) -> dict:
-        """What a cell's result depends on besides its own coordinates (stored in each cell's JSON)."""
+    def training_signature(self, task: str) -> dict:
+        """What a cell of ``task`` depends on besides its own coordinates (stored in each cell's JSON)."""
         preset = json.loads(Path(self.policy_config).read_text())
         return {
             "policy_preset": preset.get("policy", {}),
             "policy_config": self.policy_config,
             "policy_overrides": self.policy_overrides,
             "env": self.env,
-            "steps": self.steps,
+            "steps": self.steps_for(task),
             "batch_size": self.batch_size,
             "save_freq": self.save_freq,
             "rank_checkpoints": self.rank_checkpoints,
@@ -223,9 +249,13 @@ class GridConfig:
             "eval": asdict(self.eval),
         }
 
-    def signature_hash(self) -> str:
-        text = json.dumps(self.training_signature(), sort_keys=True)
+    def signature_hash(self, task: str) -> str:
+        text = json.dumps(self.training_signature(task), sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+    def signatures(self) -> dict[str, str]:
+        """The settings signature of each task's cells (they differ only where `task_steps` sets a task)."""
+        return {task: self.signature_hash(task) for task in self.tasks}
 
 
 @dataclass(frozen=True)

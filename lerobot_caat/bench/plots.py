@@ -15,7 +15,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from lerobot_caat.bench.grid import METHODS
-from lerobot_caat.bench.report import curve_points, method_order, pooled_success
+from lerobot_caat.bench.report import curve_points, method_order, pooled_counts, pooled_success
 from lerobot_caat.bench.stats import wilson_interval
 
 DTM_PAIRS = {"concat_dtm": "concat", "gate_dtm": "gate", "caat_numerical_dtm": "caat_numerical"}
@@ -205,9 +205,7 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
         seeds = set()
         for (task, d, m), points in sorted(curve.items()):
             steps = sorted(points)
-            pooled = [
-                (sum(v[0] for v in points[s].values()), sum(v[1] for v in points[s].values())) for s in steps
-            ]
+            pooled = [pooled_counts(points[s]) for s in steps]
             ys = [100 * k / n for k, n in pooled]
             bands = [wilson_interval(k, n) for k, n in pooled]
             label = f"{METHODS[m][0]} ({task}, {d})"

@@ -112,14 +112,19 @@ def curve_points(
     return points
 
 
+def pooled_counts(per_seed: dict[int, tuple[int, int]]) -> tuple[int, int]:
+    """Training seed -> (successes, episodes) at one step: the totals over seeds."""
+    return sum(k for k, _ in per_seed.values()), sum(n for _, n in per_seed.values())
+
+
 def window_scores(steps: dict[int, dict[int, tuple[int, int]]], window: int) -> dict[int, float]:
     """Step S -> success pooled over training seeds and the ``window`` evaluated checkpoints ending at S (what a
     grid with budget S and ``rank_checkpoints=window`` would rank); only steps with a full window."""
     ordered = sorted(steps)
     scores = {}
     for i in range(window - 1, len(ordered)):
-        pooled = [v for s in ordered[i - window + 1 : i + 1] for v in steps[s].values()]
-        scores[ordered[i]] = sum(k for k, _ in pooled) / sum(n for _, n in pooled)
+        counts = [pooled_counts(steps[s]) for s in ordered[i - window + 1 : i + 1]]
+        scores[ordered[i]] = sum(k for k, _ in counts) / sum(n for _, n in counts)
     return scores
 
 
@@ -149,7 +154,7 @@ def learning_curve_table(cells: list[CellResult]) -> list[str]:
         points.items(), key=lambda kv: (kv[0][0], -kv[0][1], method_order(METHODS).index(kv[0][2]))
     ):
         for step, per_seed in sorted(steps.items()):
-            k, n = sum(v[0] for v in per_seed.values()), sum(v[1] for v in per_seed.values())
+            k, n = pooled_counts(per_seed)
             lo, hi = wilson_interval(k, n)
             seeds = ", ".join(f"{seed}: {_pct(v[0] / v[1])}" for seed, v in sorted(per_seed.items()))
             lines.append(
@@ -253,12 +258,15 @@ def performance_table(results: Path, cells: list[CellResult]) -> list[str]:
     ]
     by_method: dict[str, list[CellResult]] = defaultdict(list)
     for c in cells:
-        if not c.data.get("train_resumed"):  # a resumed run's train_s covers only its last part
+        # A resumed run's train_s covers only its last part; a reused run (`train_runs_from`) has none.
+        if not c.data.get("train_resumed") and not c.data.get("trained_by"):
             by_method[c.data["cell"]["method"]].append(c)
     for method in method_order(by_method):
         cs = by_method[method]
-        sig = cs[0].data["config"]
-        samples = [sig["steps"] * sig["batch_size"] / c.data["timings"]["train_s"] for c in cs]
+        samples = [
+            c.data["config"]["steps"] * c.data["config"]["batch_size"] / c.data["timings"]["train_s"]
+            for c in cs
+        ]
         eval_eps = sum(
             len(r["episodes"])
             for c in cs
@@ -315,19 +323,61 @@ def comparison_table(groups: dict, baseline: Path) -> list[str]:
     return lines
 
 
-def write_report(results: Path, figures: Path | None = None, compare_to: list[Path] = ()) -> str:
+def pooled_cells(
+    own: list[CellResult], others: list[Path], signatures: dict[str, str]
+) -> tuple[list[CellResult], list[str]]:
+    """The finished cells of other grids' results folders that join this grid's: one of this grid's tasks (any
+    budget: a data-efficiency grid gains the main grid's 100 demos) with that task's settings ``signatures``,
+    a cell id this grid does not have. Returns them and one line per folder saying what was taken and what
+    was left out."""
+    taken, notes, ids = [], [], {c.data["cell_id"] for c in own}
+    for folder in others:
+        cells = load_cells(Path(folder))
+        mine = [c for c in cells if c.key[0] in signatures and c.data["cell_id"] not in ids]
+        same = [c for c in mine if c.data["signature"] == signatures[c.key[0]]]
+        taken += same
+        ids |= {c.data["cell_id"] for c in same}
+        other = len(mine) - len(same)
+        notes.append(
+            f"{len(same)} cells pooled from grid `{Path(folder).name}` (same settings)"
+            + (f"; {other} of its cells left out: other settings" if other else "")
+        )
+    return taken, notes
+
+
+def write_report(
+    results: Path,
+    figures: Path | None = None,
+    compare_to: list[Path] = (),
+    pool_with: list[Path] = (),
+    signatures: dict[str, str] | None = None,
+) -> str:
     """Write ``results.md`` and ``results.csv`` (and plots) for one grid; returns the Markdown.
 
     ``compare_to``: results folders of other grids to pair against (:func:`comparison_table`).
+    ``pool_with``: results folders whose cells of this grid's tasks, each with its task's settings
+    ``signatures`` (task -> signature), join this grid's cells (:func:`pooled_cells`).
     """
     results = Path(results)
     cells = load_cells(results)
+    pool_notes: list[str] = []
+    if pool_with:
+        if signatures is None:
+            raise ValueError(
+                "write_report(pool_with=...) needs this grid's `signatures` (task -> signature)."
+            )
+        extra, pool_notes = pooled_cells(cells, list(pool_with), signatures)
+        cells += extra
     if not cells:
         return f"no finished cells under {results / 'cells'}"
     groups = _group(cells)
     lines = [f"# Grid `{results.name}`", ""]
     commits = sorted({c.data["git_commit"] for c in cells})
-    signatures = sorted({c.data["signature"] for c in cells})
+    settings = sorted({c.data["signature"] for c in cells})
+    # Cells of one task must share settings; tasks may differ (a task's own step budget, `task_steps`).
+    mixed = sorted(
+        t for t in {c.key[0] for c in cells} if len({c.data["signature"] for c in cells if c.key[0] == t}) > 1
+    )
     machines = sorted(
         {
             f"{c.data['machine']['processor']} x{c.data['machine']['cpu_count']}"
@@ -338,8 +388,10 @@ def write_report(results: Path, figures: Path | None = None, compare_to: list[Pa
     dates = sorted(c.data["finished"][:10] for c in cells)
     lines += [
         f"{len(cells)} cells, finished {dates[0]} .. {dates[-1]}; code {', '.join(commits)}; "
-        f"grid settings {', '.join(signatures)}{' (MIXED: cells come from different settings)' if len(signatures) > 1 else ''}; "
+        f"grid settings {', '.join(settings)}"
+        f"{f' (MIXED: cells of {mixed} come from different settings)' if mixed else ''}; "
         f"machine {', '.join(machines)}.",
+        *([f"Including {'; '.join(pool_notes)}."] if pool_notes else []),
         "",
         "## Success per method (ranked checkpoints x training seeds x evaluation episodes)",
         "",

@@ -110,7 +110,14 @@ class GridRunner:
         from lerobot_caat.bench.report import write_report
 
         others = [Path(self.grid.results_dir) / name for name in self.grid.compare_to]
-        return write_report(self.results, self.figures, compare_to=others)
+        pooled = [Path(self.grid.results_dir) / name for name in self.grid.pool_with]
+        return write_report(
+            self.results,
+            self.figures,
+            compare_to=others,
+            pool_with=pooled,
+            signatures=self.grid.signatures(),
+        )
 
     # ------------------------------------------------------------------ paths
     def cell_path(self, cell: Cell) -> Path:
@@ -218,7 +225,7 @@ class GridRunner:
             f"--dataset.episodes=[{episodes}]",
             *overrides,
             f"--seed={cell.seed}",
-            f"--steps={g.steps}",
+            f"--steps={g.steps_for(cell.task)}",
             f"--batch_size={g.batch_size}",
             f"--save_freq={g.save_freq}",
             f"--log_freq={max(1, g.save_freq // 3)}",
@@ -228,11 +235,43 @@ class GridRunner:
             "--wandb.enable=false",
         ]
 
+    def reusable_run(self, cell: Cell) -> dict | None:
+        """The finished training run of the same cell in one of ``train_runs_from``'s grids that is this
+        cell's run continued (see the field), as ``{"grid", "train_dir", "train_command"}``; else None."""
+        own = _without_run_length(self.train_command(cell))
+        for name in self.grid.train_runs_from:
+            record = Path(self.grid.results_dir) / name / "cells" / f"{cell.cell_id}.json"
+            if not record.exists():
+                continue
+            command = json.loads(record.read_text())["train_command"]
+            run = self.work / "train" / name / cell.cell_id
+            checkpoints = [
+                run / "checkpoints" / f"{s:06d}" / "pretrained_model" for s in self._to_evaluate(cell)
+            ]
+            if _without_run_length(command) != own or not all(c.exists() for c in checkpoints):
+                continue
+            trained = json.loads((checkpoints[-1] / "train_config.json").read_text())
+            if trained["steps"] < self.grid.steps_for(cell.task) or trained.get("scheduler") is not None:
+                continue  # a schedule depends on the run's length: its checkpoint S is not a run to S
+            return {"grid": name, "train_dir": str(run), "train_command": command}
+        return None
+
+    def run_dir(self, cell: Cell) -> Path:
+        """Where the cell's checkpoints are: its own training run or the reused one."""
+        reused = self.reusable_run(cell)
+        return Path(reused["train_dir"]) if reused else self.train_dir(cell)
+
+    def _ranked(self, cell: Cell) -> list[int]:
+        return self.grid.checkpoint_steps(cell.task)[-self.grid.rank_checkpoints :]
+
+    def _to_evaluate(self, cell: Cell) -> list[int]:
+        return self.grid.checkpoint_steps(cell.task) if self.grid.curve_checkpoints else self._ranked(cell)
+
     def train(self, cell: Cell, log: Path) -> tuple[float, bool]:
         """Train (or finish training) the cell; wall seconds of this call and whether it resumed a run."""
         start = time.perf_counter()
         out = self.train_dir(cell)
-        final = out / "checkpoints" / f"{self.grid.steps:06d}" / "pretrained_model"
+        final = out / "checkpoints" / f"{self.grid.steps_for(cell.task):06d}" / "pretrained_model"
         if final.exists():
             return 0.0, True
         last = out / "checkpoints" / "last"
@@ -250,16 +289,14 @@ class GridRunner:
 
         g, e = self.grid, self.grid.eval
         env_cfg = g.env_config(cell.task, evaluation=True)
-        ckpt_steps = g.checkpoint_steps()
-        ranked = ckpt_steps[-g.rank_checkpoints :]
-        to_eval = ckpt_steps if g.curve_checkpoints else ranked
+        ranked, to_eval, run = self._ranked(cell), self._to_evaluate(cell), self.run_dir(cell)
         ablations = e.ablations if cell.uses_tactile else []
         total = len(to_eval) * e.n_episodes + len(ablations) * e.ablation_episodes
         bar = tqdm(total=total, desc=f"eval {cell.cell_id}", unit="ep", disable=not progress)
         checkpoints, ablation_results = {}, {}
         try:
             for step in to_eval:
-                path = self.train_dir(cell) / "checkpoints" / f"{step:06d}" / "pretrained_model"
+                path = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
                 loaded = load_policy(path, env_cfg)
                 episodes, secs = evaluate(loaded, env_cfg, e.seeds(), e.batch_size, progress=bar)
                 checkpoints[str(step)] = {"episodes": [asdict(x) for x in episodes], "seconds": secs}
@@ -297,7 +334,7 @@ class GridRunner:
 
         path = self.cell_path(cell)
         data = json.loads(path.read_text())
-        missing = [s for s in self.grid.checkpoint_steps() if str(s) not in data["checkpoints"]]
+        missing = [s for s in self.grid.checkpoint_steps(cell.task) if str(s) not in data["checkpoints"]]
         if not missing:
             return False
         e = self.grid.eval
@@ -305,8 +342,9 @@ class GridRunner:
         with tqdm(
             total=len(missing) * e.n_episodes, desc=f"curve {cell.cell_id}", unit="ep", disable=not progress
         ) as bar:
+            run = self.run_dir(cell)
             for step in missing:
-                ckpt = self.train_dir(cell) / "checkpoints" / f"{step:06d}" / "pretrained_model"
+                ckpt = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
                 episodes, secs = evaluate(
                     load_policy(ckpt, env_cfg), env_cfg, e.seeds(), e.batch_size, progress=bar
                 )
@@ -328,7 +366,11 @@ class GridRunner:
         log = self.train_dir(cell).with_suffix(".log")
         started = datetime.now(UTC).isoformat(timespec="seconds")
         timings = {"collect_s": self.collect(cell.task, log)}
-        timings["train_s"], resumed = self.train(cell, log)
+        reused = self.reusable_run(cell)
+        if reused:  # evaluated from another grid's run of the same cell (`train_runs_from`)
+            timings["train_s"], resumed = 0.0, False
+        else:
+            timings["train_s"], resumed = self.train(cell, log)
         t0 = time.perf_counter()
         evaluation = self.evaluate(cell, progress=progress)
         timings["eval_s"] = time.perf_counter() - t0
@@ -339,20 +381,29 @@ class GridRunner:
             "method_label": METHODS[cell.method][0],
             "method_overrides": METHODS[cell.method][1],
             "grid": self.grid.name,
-            "signature": self.grid.signature_hash(),
-            "config": self.grid.training_signature(),
+            "signature": self.grid.signature_hash(cell.task),
+            "config": self.grid.training_signature(cell.task),
             "train_command": self.train_command(cell),
+            **({"trained_by": reused} if reused else {}),
             "git_commit": self.commit,
             "machine": machine_description(),
             "started": started,
             "finished": datetime.now(UTC).isoformat(timespec="seconds"),
             "timings": timings,
             "train_resumed": resumed,  # train_s then covers only the part trained in this attempt
-            "train_log_tail": _train_metrics(log),
+            "train_log_tail": _train_metrics(
+                Path(reused["train_dir"]).with_suffix(".log") if reused else log
+            ),
             **evaluation,
         }
         _write_json_atomic(path, result)
         return path
+
+
+def _without_run_length(command: list[str]) -> list[str]:
+    """A lerobot-train command without the flags that only say how long it ran and where it wrote, sorted
+    (grids may list the same policy overrides in another order)."""
+    return sorted(a for a in command if not a.startswith(("--steps=", "--output_dir=")))
 
 
 def _train_metrics(log: Path) -> list[str]:
@@ -409,7 +460,13 @@ def main(argv: list[str] | None = None) -> None:
     todo = [c for c in cells if not runner.cell_path(c).exists()]
     if args.dry_run:
         for c in cells:
-            print(("done  " if runner.cell_path(c).exists() else "todo  ") + c.cell_id)
+            done = runner.cell_path(c).exists()
+            reused = None if done else runner.reusable_run(c)
+            print(
+                ("done  " if done else "todo  ")
+                + c.cell_id
+                + (f"  (evaluates grid {reused['grid']}'s training run)" if reused else "")
+            )
         print(f"{len(cells) - len(todo)} of {len(cells)} cells done")
         return
     if args.max_cells is not None:
