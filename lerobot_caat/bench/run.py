@@ -11,7 +11,9 @@ run, and the evaluation of its last ``rank_checkpoints`` checkpoints on the grid
 the tactile ablations on the last checkpoint). Its result is one JSON file,
 ``<results_dir>/<name>/cells/<cell_id>.json``, written atomically when the cell is complete and never
 recomputed: delete the file to redo a cell. An interrupted training run resumes from its last checkpoint
-(``lerobot-train --resume=true``). Cells are independent jobs: they run in sequence here by default, or are
+(``lerobot-train --resume=true``). A cell whose run another grid already trained further (``train_runs_from``:
+the same command except its length, no learning-rate schedule) evaluates that run's checkpoints instead of
+training again. Cells are independent jobs: they run in sequence here by default, or are
 submitted through submitit (``--launcher=slurm``; ``--launcher=debug`` runs them through submitit's in-process
 executor, which is what the tests use).
 """
