@@ -336,3 +336,67 @@ def test_pool_with_naming_the_grid_itself_is_refused(tmp_path):
     path.write_text(json.dumps(raw))
     with pytest.raises(ValueError, match=r"grid.pool_with names this grid itself \('cpu_lift_variants'\)"):
         GridConfig.from_json(path)
+
+
+def test_touch_use_median_leaves_out_episodes_whose_event_never_happened():
+    """InsertTube and PutBottleInShelf leave their metric at -1 when the tube never reached the rim or the
+    bottle was never released; the median is over the episodes that got there, and says how many did."""
+    from lerobot_caat.bench.report import CellResult, _touch_summary
+
+    def cell(gaps):
+        episodes = [{"seed": i, "success": False, "metrics": {"release_gap": g}} for i, g in enumerate(gaps)]
+        return CellResult({"ranked_checkpoints": ["1"], "checkpoints": {"1": {"episodes": episodes}}})
+
+    assert _touch_summary([cell([-1.0, 0.002, -1.0, 0.004, 0.009])]) == (
+        "release gap, mm 4.00 (median of the 3 of 5 episodes that got there)"
+    )
+    assert _touch_summary([cell([0.001, 0.003])]) == "release gap, mm 2.00"
+    assert _touch_summary([cell([-1.0, -1.0])]) == "release gap, mm: never measured (0 of 2 episodes)"
+
+
+def test_a_cells_commit_is_dirty_for_code_changes_but_not_for_the_harnesss_own_results(tmp_path):
+    import subprocess
+
+    from lerobot_caat.bench.run import _git_commit
+
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    (tmp_path / "benchmarks" / "results").mkdir(parents=True)
+    (tmp_path / "benchmarks" / "results" / "results.md").write_text("old\n")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
+    (tmp_path / "benchmarks" / "results" / "results.md").write_text("regenerated\n")
+    commit = _git_commit(tmp_path / "benchmarks")
+    assert len(commit) == 40 and not commit.endswith("-dirty")
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert _git_commit(tmp_path / "benchmarks") == commit + "-dirty"
+
+
+def test_outcome_table_counts_each_way_an_episode_ended_per_method():
+    from lerobot_caat.bench.report import CellResult, outcome_table
+
+    def cell(method, ends):
+        episodes = [
+            {
+                "seed": i,
+                "success": end == "success",
+                "failure": None if end in ("success", "timeout") else end,
+            }
+            for i, end in enumerate(ends)
+        ]
+        data = {"cell": {"task": "LiftBottle-v0", "demos": 100, "method": method, "seed": 1}}
+        return CellResult({**data, "ranked_checkpoints": ["1"], "checkpoints": {"1": {"episodes": episodes}}})
+
+    groups = {
+        ("LiftBottle-v0", 100, "concat_dtm"): [
+            cell("concat_dtm", ["success", "crushed", "timeout", "success"])
+        ],
+        ("LiftBottle-v0", 100, "camera_only"): [cell("camera_only", ["crushed", "dropped"])],
+    }
+    lines = outcome_table(groups)
+    assert "| LiftBottle-v0: demos | method | episodes | success | crushed | dropped | timeout |" in lines
+    camera = lines.index("| 100 | Camera + state (no touch) | 2 | 0.0 | 50.0 | 50.0 | 0.0 |")
+    assert lines[camera + 1] == "| 100 | Concat + DTM | 4 | 50.0 | 25.0 | 0.0 | 25.0 |"

@@ -14,7 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import statistics
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +28,9 @@ TOUCH_METRICS = {
     "release_gap": "release gap, mm (median)",
 }
 MM_METRICS = {"insertion_offset_error", "release_gap"}
+# Metrics the tasks leave at -1 when what they measure never happened (the tube never reached the rim, the
+# bottle was never released): a median over them would mix the sentinel in, so they are left out and counted.
+EVENT_METRICS = {"insertion_offset_error", "release_gap", "press_depth"}
 
 
 @dataclass
@@ -201,8 +204,13 @@ def _touch_summary(cells: list[CellResult]) -> str:
         if name not in metrics:
             continue
         values = [e["metrics"][name] for e in eps if name in e["metrics"]]
-        med = statistics.median(values) * (1000 if name in MM_METRICS else 1)
+        happened = [v for v in values if v >= 0] if name in EVENT_METRICS else values
+        if not happened:
+            return f"{label.split(' (')[0]}: never measured (0 of {len(values)} episodes)"
+        med = statistics.median(happened) * (1000 if name in MM_METRICS else 1)
         text = f"{label.split(' (')[0]} {med:.2f}"
+        if len(happened) < len(values):
+            text += f" (median of the {len(happened)} of {len(values)} episodes that got there)"
         if name == "grip_force_ratio":
             r = pearson(
                 [e["metrics"]["peak_grip_force"] for e in eps],
@@ -236,6 +244,35 @@ def _ablation_rows(cells: list[CellResult]) -> list[tuple[str, float, float, flo
         mean, lo, hi = paired_difference(a, b)
         rows.append((ab, statistics.mean(a), statistics.mean(b), mean, lo, hi, len(seeds)))
     return rows
+
+
+def outcome_table(groups: dict[tuple[str, int, str], list[CellResult]]) -> list[str]:
+    """How the episodes ended, per task, budget and method (ranked checkpoints x seeds): success or the
+    task's failure (crushed, dropped, jammed, pressed, ...), or ``timeout`` when the episode ran out."""
+    outcomes: dict[tuple[str, int, str], Counter] = {}
+    for key, cs in groups.items():
+        counts = Counter()
+        for c in cs:
+            for episodes in c.ranked_episodes():
+                counts.update("success" if e["success"] else e.get("failure") or "timeout" for e in episodes)
+        outcomes[key] = counts
+    lines = ["", "## How the episodes ended (% of the ranked episodes)", ""]
+    for task in sorted({k[0] for k in groups}):
+        keys = sorted(
+            (k for k in groups if k[0] == task), key=lambda k: (-k[1], method_order(METHODS).index(k[2]))
+        )
+        names = ["success"] + sorted({o for k in keys for o in outcomes[k]} - {"success", "timeout"})
+        names += ["timeout"] if any("timeout" in outcomes[k] for k in keys) else []
+        lines += [
+            f"| {task}: demos | method | episodes | " + " | ".join(names) + " |",
+            "|---:|---|---:|" + "---:|" * len(names),
+        ]
+        for k in keys:
+            total = sum(outcomes[k].values())
+            cells = " | ".join(_pct(outcomes[k][name] / total) for name in names)
+            lines.append(f"| {k[1]} | {METHODS[k[2]][0]} | {total} | {cells} |")
+        lines.append("")
+    return lines
 
 
 def performance_table(results: Path, cells: list[CellResult]) -> list[str]:
@@ -423,6 +460,8 @@ def write_report(
                 "wilson_hi": hi,
             }
         )
+
+    lines += outcome_table(groups)
 
     # Every cell on its own (one training seed), with the success of each ranked checkpoint.
     lines += [

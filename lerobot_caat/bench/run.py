@@ -41,20 +41,30 @@ from lerobot_caat.envs.constants import TACTILE_SENSORS
 CELL_FORMAT = 1
 
 
-def _git_commit() -> str:
+# What the harness itself writes into a checkout (tables, cell JSONs, plots): not a code change.
+GENERATED_PATHS = ("benchmarks/results", "docs/results")
+
+
+def _git_commit(cwd: Path = Path(__file__).parent) -> str:
+    """HEAD of the checkout the code runs from, with "-dirty" when tracked files other than the harness's
+    own generated results differ from it."""
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=Path(__file__).parent,
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=cwd
         )
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            [
+                "git",
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                ":(top)",
+                *(f":(top,exclude){path}" for path in GENERATED_PATHS),
+            ],
             capture_output=True,
             text=True,
-            cwd=Path(__file__).parent,
+            cwd=cwd,
         ).stdout.strip()
         return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
