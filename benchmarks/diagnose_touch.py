@@ -7,7 +7,9 @@ that it was not trained on, frame by frame:
 - Dynamic Tactile Masking: keep ratio off / in contact, and how much of the *contact patch* survives
   (tokens whose pixels differ from the reference by more than --patch-threshold levels on average);
 - readout: share of the action queries' readout on tactile, camera and proprio tokens off / in contact
-  (head- and query-averaged, mean over decoder layers; for CAAT each group's softmax times its gamma);
+  (head- and query-averaged, mean over decoder layers; for CAAT each group's softmax times its gamma),
+  as attention mass and as each group's part of the readout (the norm of its weighted values after the
+  output projection, over the sum of the three norms; ``caat_act`` only);
 - action: the policy's first predicted grip command against the expert's, off / in contact (MAE), for the
   checkpoint and the camera-only checkpoint;
 - linear probes (ridge, fitted on training episodes, scored on the held-out ones): can the expert's grip
@@ -35,6 +37,7 @@ from lerobot_caat.core.constants import ModalityGroup
 from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
 
 GRIP = 4  # action / state index of the grip command (state: 6)
+GROUPS = {"tactile": ModalityGroup.TACTILE, "camera": ModalityGroup.CAMERA, "proprio": ModalityGroup.PROPRIO}
 
 
 def episode_range(text: str) -> list[int]:
@@ -73,7 +76,7 @@ def run_policy(ckpt: str, task: str, ds: LeRobotDataset, indices: list[int], pat
     for raw in batches(ds, indices, 64):
         batch = pre(dict(raw))
         if has_tactile:
-            with policy.capture_attention() as rec:
+            with policy.capture_attention(contributions=True) as rec:
                 chunk = policy.predict_action_chunk(batch)
         else:
             chunk = policy.predict_action_chunk(batch)
@@ -98,16 +101,18 @@ def run_policy(ckpt: str, task: str, ds: LeRobotDataset, indices: list[int], pat
         out["patch_kept"].append((changed & keep).sum(1))
         layout = rec["layout"]
         # CAAT's weights are each group's softmax times its gamma: normalise to a share of the readout.
-        for name, group in (
-            ("tactile", ModalityGroup.TACTILE),
-            ("camera", ModalityGroup.CAMERA),
-            ("proprio", ModalityGroup.PROPRIO),
-        ):
+        for name, group in GROUPS.items():
             cols = layout.group_slice(group)
             share = torch.stack(
                 [(w[:, :, cols].sum(-1) / w.sum(-1).clamp(min=1e-9)).mean(-1) for w in rec["weights"]]
             ).mean(0)
             out[f"{name}_mass"].append(share.cpu())
+        if rec["contributions"]:  # caat_act records each group's part of the readout
+            per_layer = [torch.stack([layer[g] for g in GROUPS.values()]) for layer in rec["contributions"]]
+            norms = torch.stack(per_layer).mean(0)  # (groups, B, Lq) mean over decoder layers
+            parts = (norms / norms.sum(0).clamp(min=1e-12)).mean(-1)  # (groups, B) mean over queries
+            for name, part in zip(GROUPS, parts, strict=True):
+                out[f"{name}_part"].append(part.cpu())
         feats = policy.model.caat.encode(inputs.tactile)  # (B, S, N, E)
         k = keep.reshape(feats.shape[0], feats.shape[1], -1, 1).float()
         pooled = (feats * k).sum(2) / k.sum(2).clamp(min=1)
@@ -156,9 +161,12 @@ def summarise(name: str, r: dict) -> dict:
         pt, pk = r["patch_tokens"][c], r["patch_kept"][c]
         s["contact_patch_tokens_per_frame"] = float(pt.mean())
         s["contact_patch_kept_share"] = float(pk.sum() / max(1, pt.sum()))
-        for name in ("tactile", "camera", "proprio"):
+        for name in GROUPS:
             s[f"{name}_readout_share_off_contact"] = float(r[f"{name}_mass"][~c].mean())
             s[f"{name}_readout_share_in_contact"] = float(r[f"{name}_mass"][c].mean())
+            if r.get(f"{name}_part") is not None:
+                s[f"{name}_readout_part_off_contact"] = float(r[f"{name}_part"][~c].mean())
+                s[f"{name}_readout_part_in_contact"] = float(r[f"{name}_part"][c].mean())
     print(f"\n== {name}")
     for k, v in s.items():
         print(f"  {k}: {v:.3f}" if isinstance(v, float) else f"  {k}: {v}")

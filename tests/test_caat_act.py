@@ -159,6 +159,35 @@ def test_caat_readout_uses_contact_gammas_and_masked_tokens_follow_the_form(form
     assert not policy.record_attention
 
 
+@pytest.mark.parametrize("fusion", ["concat", "caat"])
+@pytest.mark.parametrize("form", ["zero", "drop"])
+def test_readout_contributions_are_recorded_per_layer_and_group_without_changing_the_output(fusion, form):
+    """capture_attention(contributions=True): each decoder layer's per-group part of the readout (its norm
+    per sample and action query), on the packed (real-memory) and the padded path alike."""
+    policy = make_policy(fusion=fusion, use_ground_truth_contact=True, masked_tactile_tokens=form)
+    policy.eval()
+    batch = make_batch(references=True)
+    batch["observation.contact"] = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+    for key in TACTILE_KEYS:  # sample 2 keeps no tactile token
+        batch[key][2] = batch[reference_key(key)][2]
+    with torch.no_grad():
+        plain = policy.forward(batch)[0]
+        with policy.capture_attention(contributions=True) as rec:
+            recorded = policy.forward(batch)[0]
+    torch.testing.assert_close(recorded, plain, atol=1e-6, rtol=1e-5)
+    assert len(rec["contributions"]) == TINY_ACT["n_decoder_layers"]
+    for layer in rec["contributions"]:
+        assert set(layer) == {ModalityGroup.PROPRIO, ModalityGroup.CAMERA, ModalityGroup.TACTILE}
+        assert all(norms.shape == (4, TINY_ACT["chunk_size"]) for norms in layer.values())
+        assert (layer[ModalityGroup.CAMERA] > 0).all()
+        if form == "drop":  # no tactile key in sample 2: touch adds nothing to its readout
+            assert torch.count_nonzero(layer[ModalityGroup.TACTILE][2]) == 0
+            assert (layer[ModalityGroup.TACTILE][[0, 1, 3]] > 0).all()
+    with policy.capture_attention() as rec:  # off unless asked
+        policy.forward(batch)
+    assert "contributions" not in rec
+
+
 def test_masking_off_keeps_every_tactile_token():
     policy = make_policy(tactile_masking=False)
     with policy.capture_attention() as rec:

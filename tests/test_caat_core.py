@@ -21,6 +21,7 @@ from lerobot_caat.core.fusion import (
     ModalityGate,
     ModalityLayout,
     attention_projections,
+    group_contributions,
     group_scales,
     partitioned_attention,
     projected_attention,
@@ -205,6 +206,50 @@ def test_fully_masked_group_contributes_exactly_zero():
     out2, w2 = partitioned_attention(mha, q, k, v, layout, scales, key_padding_mask=kpm2, need_weights=True)
     assert torch.count_nonzero(w2[..., 6]) == 0
     torch.testing.assert_close(w2[..., 5], scales[2][:, None].expand(2, 3))
+
+
+@pytest.mark.parametrize("partitioned", [False, True])
+def test_group_contributions_plus_the_bias_are_the_readout_exactly(partitioned):
+    """Each group's part of the readout (plain and per-group softmax alike) sums, with out_proj's bias, to the
+    attention output; a masked tactile key adds nothing, a fully masked group's part is zero."""
+    torch.manual_seed(0)
+    mha = nn.MultiheadAttention(8, 2, batch_first=True).double().eval()
+    query, context = torch.randn(3, 4, 8).double(), torch.randn(3, 7, 8).double()
+    layout = ModalityLayout(
+        [(ModalityGroup.PROPRIO, 0, 2), (ModalityGroup.CAMERA, 2, 5), (ModalityGroup.TACTILE, 5, 7)]
+    )
+    kpm = torch.zeros(3, 7, dtype=torch.bool)
+    kpm[1, 6] = True
+    kpm[2, 5:] = True  # sample 2 keeps no tactile token
+    scales = group_scales(
+        layout, torch.tensor([0.7, 0.3, 0.7]).double(), torch.tensor([0.3, 0.7, 0.3]).double()
+    )
+    (q,) = attention_projections(mha, query, "q")
+    k, v = attention_projections(mha, context, "kv")
+    args = (layout, scales) if partitioned else (None, None)
+    masked = (ModalityGroup.TACTILE,) if partitioned else None
+    out, _ = projected_attention(mha, q, k, v, *args, key_padding_mask=kpm, masked_groups=masked)
+    _, heads = projected_attention(
+        mha,
+        q,
+        k,
+        v,
+        *args,
+        key_padding_mask=kpm,
+        need_weights=True,
+        masked_groups=masked,
+        per_head_weights=True,
+    )
+    assert heads.shape == (3, 2, 4, 7)
+    parts = group_contributions(mha, heads, v, layout)
+    assert set(parts) == {ModalityGroup.PROPRIO, ModalityGroup.CAMERA, ModalityGroup.TACTILE}
+    torch.testing.assert_close(sum(parts.values()) + mha.out_proj.bias, out, atol=1e-12, rtol=0)
+    assert torch.count_nonzero(parts[ModalityGroup.TACTILE][2]) == 0
+    # the head average is the weights need_weights gives without per_head_weights
+    _, mean = projected_attention(
+        mha, q, k, v, *args, key_padding_mask=kpm, need_weights=True, masked_groups=masked
+    )
+    torch.testing.assert_close(heads.mean(1), mean, atol=1e-12, rtol=0)
 
 
 def test_partitioned_attention_gradients_are_finite_with_fully_masked_group():

@@ -174,6 +174,7 @@ def projected_attention(
     key_padding_mask: Tensor | None = None,
     need_weights: bool = False,
     masked_groups: tuple[int, ...] | None = None,
+    per_head_weights: bool = False,
 ) -> tuple[Tensor, Tensor | None]:
     """:func:`partitioned_attention` on projected heads (:func:`attention_projections`), batch first.
 
@@ -182,6 +183,8 @@ def projected_attention(
         layout, scales: as for :func:`partitioned_attention`; ``layout=None`` is plain attention (one
             softmax over every key, ``scales`` unused), the concat/gate readout.
         key_padding_mask, need_weights, masked_groups: as for :func:`partitioned_attention`.
+        per_head_weights: return the weights per head, (B, heads, Lq, Lk), instead of their head average
+            (what :func:`group_contributions` takes).
     Returns:
         output (B, Lq, D) after ``attn``'s output projection, and the weights if ``need_weights``.
     """
@@ -223,4 +226,31 @@ def projected_attention(
         out = out + readout
     out = out.transpose(1, 2).reshape(bsz, lq, heads * head_dim)
     out = F.linear(out, attn.out_proj.weight, attn.out_proj.bias)
-    return out, (torch.cat(blocks, dim=-1).mean(dim=1) if need_weights else None)
+    if not need_weights:
+        return out, None
+    weights = torch.cat(blocks, dim=-1)
+    return out, (weights if per_head_weights else weights.mean(dim=1))
+
+
+def group_contributions(
+    attn: nn.MultiheadAttention, head_weights: Tensor, v: Tensor, layout: ModalityLayout
+) -> dict[int, Tensor]:
+    """Each modality group's part of an attention readout: ``out_proj`` of the weighted sum of the group's
+    values, without the bias, so that the parts plus ``attn.out_proj.bias`` are the readout exactly (for the
+    plain and the partitioned readout alike). It says how much each group moves the output, which the
+    attention weights alone do not (a group's values can be large or small).
+
+    Args:
+        head_weights: (B, heads, Lq, Lk) per-head weights as :func:`projected_attention` returns them with
+            ``per_head_weights`` (each group's block already times its scale).
+        v: (B, heads, Lk, head_dim) the projected values.
+        layout: the groups' key ranges.
+    Returns:
+        group -> (B, Lq, D).
+    """
+    bsz, _, lq, _ = head_weights.shape
+    parts = {}
+    for group, start, stop in layout.groups:
+        part = head_weights[..., start:stop] @ v[:, :, start:stop]  # (B, heads, Lq, head_dim)
+        parts[group] = F.linear(part.transpose(1, 2).reshape(bsz, lq, -1), attn.out_proj.weight)
+    return parts

@@ -357,13 +357,16 @@ class CAATPolicyMixin:
     # Visualisation
     # ------------------------------------------------------------------------------------------
     @contextlib.contextmanager
-    def capture_attention(self) -> Iterator[dict]:
+    def capture_attention(self, contributions: bool = False) -> Iterator[dict]:
         """Record readout attention weights, masks and contact state of the forward passes inside.
 
         Yields a dict filled by the model (``weights`` per decoder layer as (B, Lq, Lk), ``layout``,
         ``keep``, ``contact``, ``gammas``). Off by default, so training pays nothing for it.
+        ``contributions``: also ``contributions``, per decoder layer a dict group -> (B, Lq) norm of that
+        modality group's part of the readout (:func:`~lerobot_caat.core.fusion.group_contributions`;
+        ``caat_act`` only: the list stays empty for the other backbones).
         """
-        record: dict = {}
+        record: dict = {"contributions": []} if contributions else {}
         self.record_attention, self.last_attention = True, record
         try:
             yield record

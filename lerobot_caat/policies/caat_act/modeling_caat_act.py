@@ -35,6 +35,7 @@ from lerobot_caat.core.constants import ModalityGroup
 from lerobot_caat.core.fusion import (
     ModalityLayout,
     attention_projections,
+    group_contributions,
     group_scales,
     partitioned_attention,
     projected_attention,
@@ -57,6 +58,9 @@ class Readout:
     scales: list[Tensor] | None = None
     # When set, each layer appends its (B, Lq, Lk) head-averaged attention weights.
     weights: list[Tensor] | None = None
+    # When set (with ``weights``), each layer appends group -> (B, Lq) norm of that group's part of the
+    # readout (:func:`group_contributions`).
+    contributions: list[dict[int, Tensor]] | None = None
     # Set for a packed batch with padding: keys and values come from these rows (``encoder_out`` unused).
     memory: RealMemory | None = None
 
@@ -136,6 +140,13 @@ class CAATACTDecoderLayer(ACTDecoderLayer):
         record = readout is not None and readout.weights is not None
         if real_memory:
             x, weights = self._read_real_memory(query, readout, record)
+        elif record and readout.contributions is not None:  # the same attention, on projected heads
+            attn = self.multihead_attn
+            (q,) = attention_projections(attn, query.transpose(0, 1), "q")
+            (k,) = attention_projections(attn, key.transpose(0, 1), "k")
+            (v,) = attention_projections(attn, encoder_out.transpose(0, 1), "v")
+            x, weights = self._attend_projected(q, k, v, readout, record)
+            x = x.transpose(0, 1)
         elif readout is not None and readout.fusion == "caat":
             x, weights = partitioned_attention(
                 self.multihead_attn,
@@ -177,9 +188,18 @@ class CAATACTDecoderLayer(ACTDecoderLayer):
         (q,) = attention_projections(attn, query.transpose(0, 1), "q")
         (k,) = project_rows(attn, memory.keys, "k", memory.rows)
         (v,) = project_rows(attn, memory.values, "v", memory.rows)
+        out, weights = self._attend_projected(q, k, v, readout, record)
+        return out.transpose(0, 1), weights
+
+    def _attend_projected(
+        self, q: Tensor, k: Tensor, v: Tensor, readout: Readout, record: bool
+    ) -> tuple[Tensor, Tensor | None]:
+        """The cross-attention of ``readout.fusion`` on projected heads ((B, heads, L, head_dim) each) ->
+        (B, Lq, D); records each group's part of the readout when ``readout.contributions`` is set."""
         partitioned = readout.fusion == "caat"
+        contributions = record and readout.contributions is not None
         out, weights = projected_attention(
-            attn,
+            self.multihead_attn,
             q,
             k,
             v,
@@ -188,8 +208,13 @@ class CAATACTDecoderLayer(ACTDecoderLayer):
             key_padding_mask=readout.key_padding_mask,
             need_weights=record,
             masked_groups=(ModalityGroup.TACTILE,) if partitioned else None,
+            per_head_weights=contributions,
         )
-        return out.transpose(0, 1), weights
+        if contributions:
+            parts = group_contributions(self.multihead_attn, weights, v, readout.layout)
+            readout.contributions.append({g: part.detach().norm(dim=-1) for g, part in parts.items()})
+            weights = weights.mean(dim=1)
+        return out, weights
 
 
 class CAATACTDecoder(ACTDecoder):
@@ -323,6 +348,7 @@ class CAATACT(ACT):
         record = self.caat_handoff.record
         if record is not None:
             readout.weights = []
+            readout.contributions = record.get("contributions")
         batch_size = encoder_out.shape[1]
         decoder_in = torch.zeros(
             (self.config.chunk_size, batch_size, self.config.dim_model),
