@@ -475,11 +475,31 @@ def test_tactile_sensors_with_different_channel_counts():
         ("mask_threshold", 1.5, "mask_threshold"),
         ("tactile_image_size", (30, 30), "divisible"),
         ("optimizer_lr_fusion_scalars", 0.0, "`optimizer_lr_fusion_scalars` must be > 0"),
+        ("proprio_readout_weight", -0.5, "`proprio_readout_weight` must be >= 0"),
     ],
 )
 def test_bad_config_values_are_named(field, value, message):
     with pytest.raises(ValueError, match=message):
         make_policy(**{field: value})
+
+
+def test_proprio_readout_weight_is_refused_without_caats_readout():
+    with pytest.raises(
+        ValueError, match=r"`proprio_readout_weight`=0.5 weighs CAAT's per-group readout; fusion='concat'"
+    ):
+        make_policy(fusion="concat", proprio_readout_weight=0.5)
+
+
+def test_proprio_readout_weight_scales_only_the_proprio_readout():
+    policy = make_policy(fusion="caat", use_ground_truth_contact=True, proprio_readout_weight=0.25)
+    batch = make_batch(references=True)
+    batch["observation.contact"] = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+    with torch.no_grad(), policy.capture_attention() as rec:
+        policy.forward(batch)
+    layout, w = rec["layout"], rec["weights"][0]
+    prop, cam = layout.group_slice(ModalityGroup.PROPRIO), layout.group_slice(ModalityGroup.CAMERA)
+    torch.testing.assert_close(w[:, :, prop].sum(-1), torch.full_like(w[:, :, 0], 0.25))
+    torch.testing.assert_close(w[:, :, cam].sum(-1)[:, 0], torch.tensor([0.7, 0.3, 0.7, 0.3]))
 
 
 @pytest.mark.parametrize(("fusion", "scaling"), [("gate", "numerical"), ("caat", "learnable")])

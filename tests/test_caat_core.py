@@ -25,6 +25,7 @@ from lerobot_caat.core.fusion import (
     group_scales,
     partitioned_attention,
     projected_attention,
+    scales_for,
 )
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.core.reference import ReferenceFeatureCache
@@ -137,6 +138,17 @@ def _manual_readout(mha, q, k, v, groups, scales, kpm=None):
         out, _ = mha(q, k[a:b], v[a:b], key_padding_mask=mask)
         total = total + s[None, :, None] * (out - mha.out_proj.bias)
     return total + mha.out_proj.bias
+
+
+def test_scales_for_weighs_proprio_only_with_its_weight():
+    gamma_v, gamma_tau = torch.tensor([0.7, 0.3]), torch.tensor([0.3, 0.7])
+    groups = list(ModalityGroup)
+    paper = dict(zip(groups, scales_for(groups, gamma_v, gamma_tau), strict=True))
+    assert torch.equal(paper[ModalityGroup.PROPRIO], torch.ones(2))
+    scaled = dict(zip(groups, scales_for(groups, gamma_v, gamma_tau, proprio=0.25), strict=True))
+    assert torch.equal(scaled[ModalityGroup.PROPRIO], torch.full((2,), 0.25))
+    for g in (ModalityGroup.CAMERA, ModalityGroup.TACTILE, ModalityGroup.ACTIONS):
+        assert torch.equal(scaled[g], paper[g])
 
 
 def test_partitioned_attention_is_a_separate_softmax_per_group():

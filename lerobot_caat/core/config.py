@@ -160,6 +160,10 @@ class CAATConfig:
     gamma_no_contact: tuple[float, float] = (0.7, 0.3)
     # (gamma_v, gamma_tau) during contact (z=1).
     gamma_contact: tuple[float, float] = (0.3, 0.7)
+    # Weight of the proprio / conditioning readout r_prop in CAAT's sum gamma_v r_v + gamma_tau r_tau + w r_prop
+    # (fusion="caat" only). The paper's Eq. 11 is 1; an ablation of the readout's structure, which with 1
+    # gives the state tokens half of the readout (docs/results.md, "Full grid").
+    proprio_readout_weight: float = 1.0
     # Learning rate of the fusion's scalars (the gate's logit, the learnable gammas' logits); None: the
     # optimizer's. An Adam step moves a scalar by about one learning rate, so at 1e-4 they stay near their
     # initial values for thousands of steps (measured: docs/results.md, "Full grid").
@@ -177,6 +181,15 @@ class CAATConfig:
             raise ValueError(
                 f"`optimizer_lr_fusion_scalars` must be > 0 (or None: the optimizer's), got "
                 f"{self.optimizer_lr_fusion_scalars}."
+            )
+        if not self.proprio_readout_weight >= 0:
+            raise ValueError(
+                f"`proprio_readout_weight` must be >= 0 (the paper's readout: 1), got {self.proprio_readout_weight}."
+            )
+        if self.proprio_readout_weight != 1.0 and self.fusion != "caat":
+            raise ValueError(
+                f"`proprio_readout_weight`={self.proprio_readout_weight} weighs CAAT's per-group readout; "
+                f"fusion={self.fusion!r} has none. Use fusion='caat' or leave it at 1."
             )
         if not 0.0 <= self.contact_threshold <= 1.0:
             raise ValueError(f"`contact_threshold` must be in [0, 1], got {self.contact_threshold}.")

@@ -85,19 +85,28 @@ class ModalityLayout:
         raise KeyError(f"modality group {group} is not in this layout {self.groups}.")
 
 
-def scales_for(groups: Sequence[ModalityGroup], gamma_v: Tensor, gamma_tau: Tensor) -> list[Tensor]:
+def scales_for(
+    groups: Sequence[ModalityGroup], gamma_v: Tensor, gamma_tau: Tensor, proprio: float = 1.0
+) -> list[Tensor]:
     """The one place z's gammas become per-group readout weights: (B,) per group, in ``groups`` order.
 
-    Camera gamma_v, tactile gamma_tau, proprio / conditioning and action tokens 1.
+    Camera gamma_v, tactile gamma_tau, proprio / conditioning ``proprio`` (the config's
+    ``proprio_readout_weight``; the paper's 1), action tokens 1.
     """
     ones = torch.ones_like(gamma_v)
-    by_group = {ModalityGroup.CAMERA: gamma_v, ModalityGroup.TACTILE: gamma_tau.to(gamma_v)}
+    by_group = {
+        ModalityGroup.CAMERA: gamma_v,
+        ModalityGroup.TACTILE: gamma_tau.to(gamma_v),
+        ModalityGroup.PROPRIO: ones * proprio,
+    }
     return [by_group.get(g, ones) for g in groups]
 
 
-def group_scales(layout: ModalityLayout, gamma_v: Tensor, gamma_tau: Tensor) -> list[Tensor]:
+def group_scales(
+    layout: ModalityLayout, gamma_v: Tensor, gamma_tau: Tensor, proprio: float = 1.0
+) -> list[Tensor]:
     """:func:`scales_for` the groups of ``layout``, in layout order."""
-    return scales_for([g for g, _, _ in layout.groups], gamma_v, gamma_tau)
+    return scales_for([g for g, _, _ in layout.groups], gamma_v, gamma_tau, proprio)
 
 
 def in_projection(attn: nn.MultiheadAttention, parts: str) -> tuple[Tensor, Tensor | None]:

@@ -344,7 +344,7 @@ class CAATACT(ACT):
         readout = Readout(self.config.fusion, layout, key_padding_mask, memory=memory)
         if self.config.fusion == "caat":
             gamma_v, gamma_tau = self.caat.scaling(tokens.contact)
-            readout.scales = group_scales(layout, gamma_v, gamma_tau)
+            readout.scales = group_scales(layout, gamma_v, gamma_tau, self.config.proprio_readout_weight)
         record = self.caat_handoff.record
         if record is not None:
             readout.weights = []

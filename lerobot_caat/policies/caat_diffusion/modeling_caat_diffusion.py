@@ -479,7 +479,7 @@ class CAATDiffusionModel(DiffusionModel):
             gamma_v, gamma_tau = self.caat.scaling(contact)
             # In the readout's group order (see TransformerDenoiser.forward).
             groups = (ModalityGroup.PROPRIO, ModalityGroup.CAMERA, ModalityGroup.TACTILE)
-            scales = scales_for(groups, gamma_v, gamma_tau)
+            scales = scales_for(groups, gamma_v, gamma_tau, config.proprio_readout_weight)
         return cameras, tactile, key_padding_mask, scales
 
     def _tactile_tokens(self, inputs: TactileInputs, batch_size: int, n_obs: int) -> TactileTokens:

@@ -384,7 +384,13 @@ class CAATPI0Pytorch(PI0Pytorch):
             key_groups=key_groups.to(device),
             groups=[index.to(device) for index in group_indices(key_groups, len(ModalityGroup))],
             tactile_keys=(key_groups == ModalityGroup.TACTILE).to(device),
-            scales=torch.stack(scales_for(list(ModalityGroup), gamma_v.to(ones), gamma_tau), dim=1),
+            # proprio_readout_weight is 1 unless fusion="caat" (the config refuses it otherwise).
+            scales=torch.stack(
+                scales_for(
+                    list(ModalityGroup), gamma_v.to(ones), gamma_tau, self.config.proprio_readout_weight
+                ),
+                dim=1,
+            ),
             blend=self.caat.readout_blend.weight,
         )
         if self.caat_handoff.record is not None:
