@@ -322,42 +322,52 @@ def performance_table(results: Path, cells: list[CellResult]) -> list[str]:
 
 
 def comparison_table(groups: dict, baseline: Path) -> list[str]:
-    """Paired differences of this grid's methods minus the same (task, budget, method) of another grid."""
+    """Paired differences of this grid's methods minus another grid's methods of the same task and budget:
+    the same method first (one setting changed), then every other method of that grid (e.g. a CAAT variant
+    against the main grid's concat and gate), on the training seeds both cells have."""
     other = _group(load_cells(baseline))
     lines = [
         "",
-        f"## Paired differences against grid `{baseline.name}` (same task, budget, method and episodes)",
+        f"## Paired differences against grid `{baseline.name}` (same task, budget and episodes)",
         "",
-        f"| task | demos | method | training seeds | this grid % | `{baseline.name}` % | difference (points) | "
-        "95% interval | episodes |",
-        "|---|---:|---|---|---:|---:|---:|---|---:|",
+        f"| task | demos | method | minus (`{baseline.name}`) | training seeds | this grid % | `{baseline.name}` % | "
+        "difference (points) | 95% interval | episodes |",
+        "|---|---:|---|---|---|---:|---:|---:|---|---:|",
     ]
-    shared = sorted(set(groups) & set(other), key=lambda k: (k[0], -k[1], method_order(METHODS).index(k[2])))
-    if not shared:
-        return [
-            *lines,
-            f"| no finished cell of `{baseline.name}` matches this grid's cells | | | | | | | | |",
-        ]
-    for key in shared:
+    order = method_order(METHODS).index
+    pairs = [
+        (mine, theirs)
+        for mine in sorted(groups, key=lambda k: (k[0], -k[1], order(k[2])))
+        for theirs in sorted(
+            (k for k in other if k[:2] == mine[:2]), key=lambda k: (k[2] != mine[2], order(k[2]))
+        )
+    ]
+    rows = []
+    for key, base in pairs:
         # Only the training seeds both grids have: a seed missing on one side would not be paired.
         train_seeds = {c.data["cell"]["seed"] for c in groups[key]} & {
-            c.data["cell"]["seed"] for c in other[key]
+            c.data["cell"]["seed"] for c in other[base]
         }
         if not train_seeds:
             continue
         mine = [c for c in groups[key] if c.data["cell"]["seed"] in train_seeds]
-        theirs = [c for c in other[key] if c.data["cell"]["seed"] in train_seeds]
+        theirs = [c for c in other[base] if c.data["cell"]["seed"] in train_seeds]
         sa, sb = _pooled_scores(mine), _pooled_scores(theirs)
         seeds = sorted(set(sa) & set(sb))
         mean, lo, hi = paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds])
         task, demos, method = key
-        lines.append(
-            f"| {task} | {demos} | {METHODS[method][0]} | {', '.join(map(str, sorted(train_seeds)))} | "
-            f"{_pct(statistics.mean(sa[s] for s in seeds))} | "
+        rows.append(
+            f"| {task} | {demos} | {METHODS[method][0]} | {METHODS[base[2]][0]} | "
+            f"{', '.join(map(str, sorted(train_seeds)))} | {_pct(statistics.mean(sa[s] for s in seeds))} | "
             f"{_pct(statistics.mean(sb[s] for s in seeds))} | {100 * mean:+.1f} | "
             f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(seeds)} |"
         )
-    return lines
+    if not rows:
+        return [
+            *lines,
+            f"| no finished cell of `{baseline.name}` matches this grid's cells | | | | | | | | | |",
+        ]
+    return lines + rows
 
 
 def pooled_cells(
