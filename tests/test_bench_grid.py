@@ -237,6 +237,46 @@ def test_paired_differences_use_only_the_training_seeds_both_methods_have(tmp_pa
     assert f"| 1000 | {expected:+.1f} |" in row and row.endswith("| 200 |")
 
 
+def test_differences_pooled_over_tasks_are_the_mean_of_the_tasks_paired_differences(tmp_path):
+    """Committed cpu_main cells of two tasks, 200 paired episodes each: the pooled row is the tasks' mean
+    difference over the 400 (task, episode) units, with the normal interval of those units."""
+    import shutil
+    from pathlib import Path
+
+    from lerobot_caat.bench.report import CellResult, _pooled_scores, write_report
+    from lerobot_caat.bench.stats import paired_difference
+
+    src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_main" / "cells"
+    (tmp_path / "cells").mkdir()
+    diffs_a, diffs_b = [], []
+    for task in ("LiftBottle-v0", "InsertTube-v0"):
+        scores = []
+        for method in ("caat_numerical_dtm", "concat_dtm"):
+            names = [f"{task}__{method}__100demos__seed{s}.json" for s in (1000, 1001)]
+            for name in names:
+                shutil.copy(src / name, tmp_path / "cells" / name)
+            scores.append(_pooled_scores([CellResult(json.loads((src / n).read_text())) for n in names]))
+        episodes = sorted(scores[0])
+        assert len(episodes) == 200 and sorted(scores[1]) == episodes
+        diffs_a += [scores[0][e] for e in episodes]
+        diffs_b += [scores[1][e] for e in episodes]
+    mean, lo, hi = paired_difference(diffs_a, diffs_b)
+    report = write_report(tmp_path)
+    section = report.split("Pooled over tasks")[1].split("##")[0]
+    row = next(line for line in section.splitlines() if "| CAAT (numerical) + DTM | Concat + DTM |" in line)
+    assert row.startswith("| 2 tasks | 100 |")
+    assert f"| 1000, 1001 | {100 * mean:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | 400 |" in row
+    per_task = report.split("## Paired differences (same evaluation episodes")[1].split("Pooled over tasks")[
+        0
+    ]
+    task_means = [
+        float(line.split("|")[6])
+        for line in per_task.splitlines()
+        if "| CAAT (numerical) + DTM | Concat + DTM |" in line
+    ]
+    assert len(task_means) == 2 and abs(sum(task_means) / 2 - 100 * mean) < 0.1  # rounding of the rows
+
+
 def test_learning_curve_table_pools_seeds_per_step_with_wilson_intervals(tmp_path):
     """Two synthetic curve cells (seeds 1 and 2, checkpoints 2 and 4, one ranked): exact pooled values."""
     from lerobot_caat.bench.report import CellResult, curve_points, learning_curve_table

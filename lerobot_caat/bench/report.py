@@ -344,23 +344,17 @@ def comparison_table(groups: dict, baseline: Path) -> list[str]:
     ]
     rows = []
     for key, base in pairs:
-        # Only the training seeds both grids have: a seed missing on one side would not be paired.
-        train_seeds = {c.data["cell"]["seed"] for c in groups[key]} & {
-            c.data["cell"]["seed"] for c in other[base]
-        }
-        if not train_seeds:
+        paired = _paired_scores(groups[key], other[base])
+        if paired is None:
             continue
-        mine = [c for c in groups[key] if c.data["cell"]["seed"] in train_seeds]
-        theirs = [c for c in other[base] if c.data["cell"]["seed"] in train_seeds]
-        sa, sb = _pooled_scores(mine), _pooled_scores(theirs)
-        seeds = sorted(set(sa) & set(sb))
-        mean, lo, hi = paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds])
+        train_seeds, xa, xb = paired
+        mean, lo, hi = paired_difference(xa, xb)
         task, demos, method = key
         rows.append(
             f"| {task} | {demos} | {METHODS[method][0]} | {METHODS[base[2]][0]} | "
-            f"{', '.join(map(str, sorted(train_seeds)))} | {_pct(statistics.mean(sa[s] for s in seeds))} | "
-            f"{_pct(statistics.mean(sb[s] for s in seeds))} | {100 * mean:+.1f} | "
-            f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(seeds)} |"
+            f"{', '.join(map(str, train_seeds))} | {_pct(statistics.mean(xa))} | "
+            f"{_pct(statistics.mean(xb))} | {100 * mean:+.1f} | "
+            f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(xa)} |"
         )
     if not rows:
         return [
@@ -390,6 +384,62 @@ def pooled_cells(
             + (f"; {other} of its cells left out: other settings" if other else "")
         )
     return taken, notes
+
+
+def _paired_scores(
+    cells_a: list[CellResult], cells_b: list[CellResult]
+) -> tuple[list[int], list[float], list[float]] | None:
+    """Two methods' cells of one task and budget on the training seeds both have (a seed only one has would
+    compare different training runs): (those seeds, a's and b's per-episode scores on the episodes both
+    evaluated, in episode order); None without a common seed."""
+    common = {c.data["cell"]["seed"] for c in cells_a} & {c.data["cell"]["seed"] for c in cells_b}
+    if not common:
+        return None
+    sa = _pooled_scores([c for c in cells_a if c.data["cell"]["seed"] in common])
+    sb = _pooled_scores([c for c in cells_b if c.data["cell"]["seed"] in common])
+    episodes = sorted(set(sa) & set(sb))
+    return sorted(common), [sa[e] for e in episodes], [sb[e] for e in episodes]
+
+
+def across_tasks_table(
+    across_tasks: dict[tuple[int, str, str], list[tuple[str, list[int], list[float], list[float]]]],
+) -> list[str]:
+    """Paired differences pooled over tasks: every (task, episode) pair is one unit, so with the same number
+    of episodes per task the mean is the mean of the tasks' differences. Only method pairs on at least two
+    tasks; the seeds column names a task whose common seeds differ from the others'."""
+    rows = []
+    order = method_order(METHODS).index
+    for (demos, a, b), per_task in sorted(across_tasks.items(), key=lambda kv: (-kv[0][0], order(kv[0][1]))):
+        if len(per_task) < 2:
+            continue
+        xa = [v for _, _, scores, _ in per_task for v in scores]
+        xb = [v for _, _, _, scores in per_task for v in scores]
+        mean, lo, hi = paired_difference(xa, xb)
+        seeds = Counter(tuple(common) for _, common, _, _ in per_task).most_common(1)[0][0]
+        seeds_text = ", ".join(map(str, seeds))
+        odd = [
+            f"{task}: {', '.join(map(str, common))}"
+            for task, common, _, _ in per_task
+            if tuple(common) != seeds
+        ]
+        if odd:
+            seeds_text += f" ({'; '.join(odd)})"
+        rows.append(
+            f"| {len(per_task)} tasks | {demos} | {METHODS[a][0]} | {METHODS[b][0]} | {seeds_text} | {100 * mean:+.1f} | "
+            f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(xa)} |"
+        )
+    if not rows:
+        return []
+    return [
+        "",
+        "Pooled over tasks (each task's paired episodes together; tasks: "
+        + ", ".join(sorted({t for v in across_tasks.values() if len(v) > 1 for t, *_ in v}))
+        + "):",
+        "",
+        "| tasks | demos | method | minus | training seeds | difference (points) | 95% interval | episodes |",
+        "|---|---:|---|---|---|---:|---|---:|",
+        *rows,
+    ]
 
 
 def write_report(
@@ -522,24 +572,26 @@ def write_report(
     by_setting: dict[tuple[str, int], list[str]] = defaultdict(list)
     for task, demos, method in groups:
         by_setting[(task, demos)].append(method)
+    # (demos, a, b) -> per task: (training seeds, a's and b's scores on the paired episodes)
+    across_tasks: dict[tuple[int, str, str], list[tuple[str, list[int], list[float], list[float]]]] = (
+        defaultdict(list)
+    )
     for (task, demos), methods in sorted(by_setting.items(), key=lambda kv: (kv[0][0], -kv[0][1])):
         ordered = method_order(methods)
         for i, a in enumerate(ordered):
             for b in ordered[:i]:
-                # A method with a seed the other lacks would compare different training runs: pair common seeds.
-                cells_a, cells_b = groups[(task, demos, a)], groups[(task, demos, b)]
-                common = {c.data["cell"]["seed"] for c in cells_a} & {c.data["cell"]["seed"] for c in cells_b}
-                if not common:
+                paired = _paired_scores(groups[(task, demos, a)], groups[(task, demos, b)])
+                if paired is None:
                     continue
-                sa = _pooled_scores([c for c in cells_a if c.data["cell"]["seed"] in common])
-                sb = _pooled_scores([c for c in cells_b if c.data["cell"]["seed"] in common])
-                seeds = sorted(set(sa) & set(sb))
-                mean, lo, hi = paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds])
+                common, xa, xb = paired
+                across_tasks[(demos, a, b)].append((task, common, xa, xb))
+                mean, lo, hi = paired_difference(xa, xb)
                 lines.append(
                     f"| {task} | {demos} | {METHODS[a][0]} | {METHODS[b][0]} | "
-                    f"{', '.join(map(str, sorted(common)))} | {100 * mean:+.1f} | "
-                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(seeds)} |"
+                    f"{', '.join(map(str, common))} | {100 * mean:+.1f} | "
+                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(xa)} |"
                 )
+    lines += across_tasks_table(across_tasks)
 
     lines += learning_curve_table(cells)
 
