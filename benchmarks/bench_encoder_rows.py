@@ -1,20 +1,21 @@
-"""Alternatives for caat_act's real-row encoder, timed on the encoder inputs of real training batches.
+"""caat_act's real-row encoder, timed on the encoder inputs of real training batches.
 
 After packing, the transformer encoder holds the ~11 camera / proprio tokens of every sample plus its kept
-tactile tokens; ``encode_real_tokens`` runs the per-token layers on the real rows and one attention call per
-layer over the padded layout (padding masked as keys). Out of contact a sample keeps no tactile token, so a
-batch is bimodal (most samples 11 tokens long, the rest 60-120) and the padded attention computes mostly
-padding. This script captures the encoder's real-row inputs of ``--batches`` real training batches (the
-policy built as ``lerobot-train`` builds it) and times forward + backward of the encoder on them for:
+tactile tokens; ``encode_real_tokens`` runs the per-token layers on the real rows. Out of contact a sample
+keeps no tactile token, so a batch is bimodal (most samples 11 tokens long, the rest 60-120) and one
+attention call over the padded layout computes mostly padding. This script captures the encoder's real-row
+inputs of ``--batches`` real training batches (the policy built as ``lerobot-train`` builds it) and times
+forward + backward of the encoder on them, in training mode (the config's dropout, what a training step
+pays) and without dropout (eval), for:
 
-- ``padded attention``: today's ``encode_real_tokens``;
-- ``attention by length``: the same layers, the attention split into two groups of samples (short / long,
-  the split that minimises the summed squared widths), each cut to its own width; exact;
-- ``torch.compile``: ``torch.compile(encode_real_tokens, dynamic=True)`` (inductor, C++ on CPU); the compile
-  time is printed, not timed.
+- ``one padded call``: every layer's attention as one call over the padded layout (``by_length=False``);
+- ``per length group``: the attention per :class:`~lerobot_caat.core.token_packing.LengthGroup`
+  (``by_length=True``; what training uses by default since it has dropout);
+- ``torch.compile`` (with ``--compile``): ``torch.compile(encode_real_tokens, dynamic=True)`` (inductor,
+  C++ on CPU) of the default; the compile time is printed, not timed.
 
     python benchmarks/bench_encoder_rows.py --dataset-root outputs/bench/data/LiftBottle-v0_150ep_seed0 \\
-        --config configs/caat_act_cpu.json [--batch 16] [--batches 6] [--rounds 10] [--no-compile]
+        --config configs/caat_act_cpu.json [--batch 16] [--batches 6] [--rounds 10] [--compile]
 """
 
 from __future__ import annotations
@@ -22,9 +23,9 @@ from __future__ import annotations
 import functools
 import statistics
 import time
+from collections.abc import Callable
 
 import torch
-import torch.nn.functional as F  # noqa: N812
 from bench_tactile_cost import draw_batches
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
@@ -33,7 +34,8 @@ from timing import run_interleaved, timed
 from torch import Tensor
 
 import lerobot_caat.policies.caat_act.modeling_caat_act as caat_act_modeling
-from lerobot_caat.core.token_packing import TokenRows, project_rows
+from lerobot_caat.core import token_packing
+from lerobot_caat.core.token_packing import TokenRows
 
 Captured = tuple[Tensor, Tensor, TokenRows]
 
@@ -58,47 +60,18 @@ def capture_encoder_inputs(policy, batches: list[dict]) -> list[Captured]:
     return captured
 
 
-def length_groups(rows: TokenRows) -> list[tuple[Tensor, int, Tensor | None]]:
-    """Two groups of samples (short, long) with their width and key mask (None where no padding remains)."""
-    bsz = rows.shape[0]
-    allowed = rows.allowed_keys  # (B, 1, 1, L)
-    counts = allowed.reshape(bsz, -1).sum(1)
-    order = torch.argsort(counts, stable=True)
-    widths = counts[order].tolist()
-    split = min(range(1, bsz + 1), key=lambda s: s * widths[s - 1] ** 2 + (bsz - s) * widths[-1] ** 2)
-    groups = []
-    for index, width in ((order[:split], widths[split - 1]), (order[split:], widths[-1])):
-        if len(index):
-            mask = allowed[index][..., :width]
-            groups.append((index, width, None if bool(mask.all()) else mask))
-    return groups
+def with_attention(by_length: bool | None) -> Callable:
+    """``encode_real_tokens`` with every layer's attention forced to one form (None: the default)."""
+    default = token_packing.row_self_attention
 
+    def encode(encoder, x, pos_embed, rows):
+        caat_act_modeling.row_self_attention = functools.partial(default, by_length=by_length)
+        try:
+            return caat_act_modeling.encode_real_tokens(encoder, x, pos_embed, rows)
+        finally:
+            caat_act_modeling.row_self_attention = default
 
-def self_attention_by_length(attn, x: Tensor, qk: Tensor, rows: TokenRows) -> Tensor:
-    """``row_self_attention`` with the attention run per group of :func:`length_groups` (no dropout: the
-    bench preset's attention dropout is applied to the weights, not needed for timing)."""
-    q, k = project_rows(attn, qk, "qk", rows)
-    (v,) = project_rows(attn, x, "v", rows)
-    length = q.shape[2]
-    outs, order = [], []
-    for index, width, mask in length_groups(rows):
-        out = F.scaled_dot_product_attention(
-            q[index, :, :width], k[index, :, :width], v[index, :, :width], attn_mask=mask
-        )
-        outs.append(F.pad(out, (0, 0, 0, length - width)))
-        order.append(index)
-    out = torch.cat(outs)[torch.argsort(torch.cat(order))]
-    out = rows.gather(out.transpose(1, 2).flatten(2))
-    return F.linear(out, attn.out_proj.weight, attn.out_proj.bias)
-
-
-def encode_by_length(encoder, x: Tensor, pos_embed: Tensor, rows: TokenRows) -> Tensor:
-    original = caat_act_modeling.row_self_attention
-    caat_act_modeling.row_self_attention = self_attention_by_length
-    try:
-        return caat_act_modeling.encode_real_tokens(encoder, x, pos_embed, rows)
-    finally:
-        caat_act_modeling.row_self_attention = original
+    return encode
 
 
 def forward_backward(encode, encoder, captured: list[Captured], counter: list[int]) -> Tensor:
@@ -114,7 +87,7 @@ def main() -> None:
     ap = argument_parser(__doc__)
     ap.add_argument("--batches", type=int, default=6)
     ap.add_argument("--rounds", type=int, default=10)
-    ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument("--compile", action="store_true")
     args = ap.parse_args()
 
     meta = LeRobotDatasetMetadata("local/bench", root=args.dataset_root)
@@ -128,44 +101,53 @@ def main() -> None:
     if not captured:
         raise SystemExit("no batch had padding: the real-row encoder was never called")
     encoder = policy.model.encoder
-    encoder.eval()  # no dropout, so that every variant computes the same function
     widths = [rows.shape[1] for _, _, rows in captured]
     real = [int(rows.index.numel()) for _, _, rows in captured]
+    groups = [len(rows.length_groups().groups) for _, _, rows in captured]
     print(
         f"{len(captured)} batches of {args.batch}: padded width {statistics.median(widths)} tokens, "
         f"{statistics.mean(r / (args.batch * w) for r, w in zip(real, widths, strict=True)):.2f} of the "
-        "padded layout real"
+        f"padded layout real, {statistics.median(groups)} length groups (median); dropout {cfg.dropout}"
     )
-    variants = {
-        "padded attention": caat_act_modeling.encode_real_tokens,
-        "attention by length": encode_by_length,
-    }
-    if not args.no_compile:
+    variants = {"one padded call": with_attention(False), "per length group": with_attention(True)}
+    if args.compile:
         compiled = torch.compile(caat_act_modeling.encode_real_tokens, dynamic=True)
+        encoder.train()
         start = time.perf_counter()
         for i in range(len(captured)):
             forward_backward(compiled, encoder, captured, [i])
         print(f"torch.compile: first pass over the batches (compiling) {time.perf_counter() - start:.0f} s")
-        variants["torch.compile"] = compiled
+        variants["torch.compile (default form)"] = compiled
 
-    reference = [caat_act_modeling.encode_real_tokens(encoder, x, p, r).detach() for x, p, r in captured]
+    encoder.eval()  # without dropout every variant computes the same function
+    reference = [with_attention(False)(encoder, x, p, r).detach() for x, p, r in captured]
     for name, encode in variants.items():
         err = max(
             float((encode(encoder, x, p, r).detach() - ref).abs().max())
             for (x, p, r), ref in zip(captured, reference, strict=True)
         )
-        print(f"{name}: max |output - padded attention's| = {err:.1e}")
-    timers = {
-        name: timed(functools.partial(forward_backward, encode, encoder, captured, [0]))
-        for name, encode in variants.items()
-    }
+        print(f"{name}: max |output - one padded call's| without dropout = {err:.1e}")
+    timers = {}
+    for mode in ("train", "eval"):
+        for name, encode in variants.items():
+            run = functools.partial(forward_backward, encode, encoder, captured, [0])
+            timers[f"{name} | {mode}"] = timed(functools.partial(in_mode, encoder, mode == "train", run))
     samples = run_interleaved(timers, args.rounds * len(captured), args.warmup)
-    base = statistics.median(samples["padded attention"])
     print(f"\nthreads {torch.get_num_threads()} | {args.config} {' '.join(args.set)} | batch {args.batch}")
-    print("| encoder forward + backward | ms (median) | vs padded attention |\n|---|---:|---:|")
-    for name, values in samples.items():
-        med = statistics.median(values)
-        print(f"| {name} | {med * 1000:.1f} | {med / base:.2f} |")
+    print(
+        "| encoder forward + backward | train (dropout) ms | vs one padded call | eval ms | vs one padded call |"
+    )
+    print("|---|---:|---:|---:|---:|")
+    med = {k: statistics.median(v) * 1000 for k, v in samples.items()}
+    for name in variants:
+        t, e = med[f"{name} | train"], med[f"{name} | eval"]
+        bt, be = med["one padded call | train"], med["one padded call | eval"]
+        print(f"| {name} | {t:.1f} | {t / bt:.2f} | {e:.1f} | {e / be:.2f} |")
+
+
+def in_mode(module: torch.nn.Module, training: bool, run: Callable[[], object]) -> None:
+    module.train(training)
+    run()
 
 
 if __name__ == "__main__":

@@ -142,15 +142,19 @@ def test_caat_diffusion_packed_equals_unpacked(fusion, pattern):
     policy = CAATDiffusionPolicy(config)
     batch = _touch(model_batch(3), pattern, history=True)
     _assert_same_training(policy, batch)
-    policy.eval()
-    obs = {k: v for k, v in batch.items() if not k.startswith("action")}
-    noise = torch.randn(3, config.horizon, policy.config.action_feature.shape[0])
+    # The denoising loop amplifies float32 rounding (differently with the number of threads): compare in
+    # float64, where the packed and unpacked chunks must agree to rounding.
+    policy.eval().double()
+    obs = {
+        k: v.double() if v.is_floating_point() else v for k, v in batch.items() if not k.startswith("action")
+    }
+    noise = torch.randn(3, config.horizon, policy.config.action_feature.shape[0], dtype=torch.float64)
     actions = []
     for pack in (True, False):
         policy.config.pack_kept_tactile_tokens = pack
         torch.manual_seed(1)  # DDPM draws fresh noise at every denoising step
         actions.append(policy.predict_action_chunk(dict(obs), noise=noise))
-    torch.testing.assert_close(actions[0], actions[1], **TOLERANCE)
+    torch.testing.assert_close(actions[0], actions[1], rtol=0.0, atol=1e-10)
 
 
 @pytest.mark.parametrize("fusion", ["caat", "concat", "gate"])
@@ -241,3 +245,87 @@ def test_caat_act_training_runs_the_encoder_on_real_tokens_when_packed(monkeypat
     torch.testing.assert_close(weights.sum(-1), torch.ones_like(weights[..., 0]))
     assert torch.count_nonzero(weights[0, :, tactile]) == 0  # sample 0 keeps no tactile token
     assert (weights[2, :, tactile] > 0).all()  # sample 2 keeps them all (the batch's width)
+
+
+def test_length_partition_groups_sorted_lengths_to_minimise_padded_area_plus_call_cost():
+    from lerobot_caat.core.token_packing import length_partition
+
+    lengths = [11, 100, 11, 95, 11, 60]
+    assert length_partition(lengths, call_cost=0) == [[0, 2, 4], [5], [3], [1]]  # area only: every width
+    assert length_partition(lengths, call_cost=10**9) == [[0, 2, 4, 5, 3, 1]]  # one call
+    # 3 * 11^2 + 3 * 100^2 + 2 * 8000 beats one call (6 * 100^2 + 8000); splitting off the 60 saves 6400
+    assert length_partition(lengths, call_cost=8000) == [[0, 2, 4], [5, 3, 1]]
+    assert length_partition(lengths, call_cost=4096) == [[0, 2, 4], [5], [3, 1]]  # 6400 > 4096
+    assert sorted(i for g in length_partition(lengths, 4096) for i in g) == list(range(len(lengths)))
+
+
+@pytest.mark.parametrize("call_cost", [0, 20, 10**9])
+def test_attention_per_length_group_equals_one_call_over_the_padded_layout(call_cost):
+    """``row_self_attention`` per :class:`LengthGroup` (each sample's real tokens first, wherever its padding
+    sits) against one masked call over the padded layout: outputs and every gradient, float64."""
+    from lerobot_caat.core.token_packing import TokenRows, row_self_attention
+
+    torch.manual_seed(0)
+    attn = torch.nn.MultiheadAttention(16, 4, dropout=0.0).double()
+    padding = torch.zeros(5, 9, dtype=torch.bool)
+    padding[0, 3:] = True  # 3 real tokens
+    padding[1, [1, 4, 5]] = True  # padding in the middle
+    padding[3, 1:] = True  # 1 real token
+    padding[4, 2:7] = True
+    rows = TokenRows.from_padding(padding)
+    n = int((~padding).sum())
+    x = torch.randn(n, 16, dtype=torch.float64, requires_grad=True)
+    qk = torch.randn(n, 16, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(n, 16, dtype=torch.float64)
+    results = []
+    for by_length in (False, True):
+        rows._groups = None
+        x.grad = qk.grad = None
+        attn.zero_grad()
+        rows.length_groups(call_cost)
+        out = row_self_attention(attn, x, qk, rows, by_length=by_length)
+        (out * weights).sum().backward()
+        results.append(
+            [out.detach(), x.grad.clone(), qk.grad.clone(), *(p.grad.clone() for p in attn.parameters())]
+        )
+    assert (
+        len(rows.length_groups().groups) == {0: 5, 20: 3, 10**9: 1}[call_cost]
+    )  # real lengths 3, 6, 9, 1, 4
+    for got, expected in zip(*results, strict=True):
+        torch.testing.assert_close(got, expected, rtol=0.0, atol=1e-12)
+
+
+def test_on_cpu_caat_act_runs_the_encoder_attention_per_length_group(monkeypatch):
+    """caat_act's packed encoder groups its attention by length on CPU, in training (dropout on: losses and
+    gradients finite, the rest is the float64 equality above) and in eval, where its actions equal the
+    one-call form's."""
+    from lerobot_caat.core import token_packing
+    from lerobot_caat.policies.caat_act import modeling_caat_act
+
+    grouped = []
+    real = token_packing.TokenRows.length_groups
+    monkeypatch.setattr(
+        token_packing.TokenRows, "length_groups", lambda self, *a: grouped.append(1) or real(self, *a)
+    )
+    policy = act_policy(fusion="caat", reference_mode="key", reference_keys=["ref_l", "ref_r"])
+    assert policy.config.dropout > 0
+    batch = _touch(act_batch(3, references=True), "-qa")
+    policy.train()
+    loss, _ = policy.forward(dict(batch))
+    loss.backward()
+    assert grouped and torch.isfinite(loss)
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in policy.parameters())
+    policy.eval()
+    obs = {k: v for k, v in batch.items() if not k.startswith("action")}
+    with torch.no_grad():
+        grouped.clear()
+        policy.reset()
+        by_length = policy.predict_action_chunk(dict(obs))
+        assert grouped
+        default = token_packing.row_self_attention
+        monkeypatch.setattr(modeling_caat_act, "row_self_attention", lambda *a: default(*a, by_length=False))
+        grouped.clear()
+        policy.reset()
+        one_call = policy.predict_action_chunk(dict(obs))
+        assert not grouped
+    torch.testing.assert_close(by_length, one_call, **TOLERANCE)

@@ -7,11 +7,19 @@ batch to the largest kept count K; samples with fewer kept tokens are padded wit
 readout cost then scale with the keep ratio instead of the sensor resolution (on LiftBottle-v0 about a
 quarter of the tokens are kept). Within a batch the padding still costs every per-token layer;
 :class:`TokenRows` and :func:`row_self_attention` run a transformer layer on the real tokens only.
+
+Out of contact a sample keeps no tactile token, so a training batch is bimodal (on LiftBottle-v0 about half
+its samples hold the ~11 camera / proprio tokens, the rest 60-120): one attention call over the padded
+layout computes mostly padding. On CPU the attention therefore runs per :class:`LengthGroup` of samples,
+each cut to its own width. In training this matters most: the dropout mask is drawn for every (query, key)
+pair of the layout, and dropout keeps PyTorch's CPU attention on its unfused path (encoder forward +
+backward 0.66x, without dropout 0.86x; benchmarks/bench_encoder_rows.py). On GPU the fused kernels take the
+mask and dropout in one call, so there it stays one call (not measured here).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -84,13 +92,62 @@ def tactile_sequence(
 
 
 @dataclass
+class LengthGroup:
+    """Samples of a padded batch whose attention runs as one call, cut to the group's widest sample."""
+
+    # Samples in the group and its width (its widest sample's real token count).
+    samples: int
+    width: int
+    # (samples, 1, 1, width) True for keys that take part; None when every sample of the group is that wide.
+    allowed_keys: Tensor | None
+
+
+@dataclass
+class GroupedRows:
+    """The N real rows laid out group after group, each sample's real tokens first, then its padding
+    (attention does not depend on the order of its keys: the positions are already in queries and keys)."""
+
+    groups: list[LengthGroup]
+    # (M,) row of each slot of the concatenated group layouts (M = sum of samples * width); N for padding,
+    # which reads an appended zero row.
+    source: Tensor
+    # (N,) slot of each row in that layout.
+    destination: Tensor
+
+
+def length_partition(lengths: list[int], call_cost: int) -> list[list[int]]:
+    """Samples (indices into ``lengths``) grouped by length: contiguous runs of the sorted lengths that
+    minimise the padded attention area, sum of samples * width^2 over groups, plus ``call_cost`` (in the same
+    units: (query, key) pairs) per group. Exact for any grouping; this only decides the cost."""
+    order = sorted(range(len(lengths)), key=lambda i: lengths[i])
+    widths = [lengths[i] for i in order]
+    # best[j]: the least cost of the first j sorted samples; cut[j]: where their last group starts.
+    best, cut = [0.0] + [float("inf")] * len(widths), [0] * (len(widths) + 1)
+    for j in range(1, len(widths) + 1):
+        for i in range(j):
+            cost = best[i] + (j - i) * widths[j - 1] ** 2 + call_cost
+            if cost < best[j]:
+                best[j], cut[j] = cost, i
+    groups, j = [], len(widths)
+    while j > 0:
+        groups.append(order[cut[j] : j])
+        j = cut[j]
+    return groups[::-1]
+
+
+# Per-call cost of an attention call with dropout, in (query, key) pairs of attention area (CPU, measured
+# with benchmarks/bench_encoder_rows.py): a group is split off when it saves more area than this.
+GROUP_CALL_COST = 4096
+
+
+@dataclass
 class TokenRows:
     """The real tokens of a padded batch as rows: per-token layers run on these rows only.
 
     Packing leaves a batch as wide as its sample with the most kept tokens; the others carry padding that
     every per-token layer (projections, feed-forward, norms) would still compute. Here those layers see
     only the N real tokens; attention scatters them back to the padded (B, L) layout, where padding is no
-    key. Padding rows come back as zeros (no query is ever read there).
+    key, or runs per :class:`LengthGroup`. Padding rows come back as zeros (no query is ever read there).
     """
 
     # (N,) indices of the real tokens in the batch-first flattened (B * L) layout, in order.
@@ -99,13 +156,18 @@ class TokenRows:
     shape: tuple[int, int]
     # (B, 1, 1, L) True for keys that take part (the attention mask of the padded layout).
     allowed_keys: Tensor
+    # Real tokens per sample (B host ints, in batch order).
+    lengths: list[int]
+    _groups: GroupedRows | None = field(default=None, repr=False)
 
     @classmethod
     def from_padding(cls, key_padding_mask: Tensor) -> TokenRows:
-        """From a (B, L) mask, True for padding (ignored keys). Costs one host sync (the row count)."""
+        """From a (B, L) mask, True for padding (ignored keys). Costs one host sync (the per-sample counts)."""
         bsz, length = key_padding_mask.shape
-        index = (~key_padding_mask).reshape(-1).nonzero().squeeze(1)
-        return cls(index=index, shape=(bsz, length), allowed_keys=~key_padding_mask[:, None, None, :])
+        real = ~key_padding_mask
+        lengths = real.sum(dim=1).tolist()
+        index = real.reshape(-1).nonzero().squeeze(1)
+        return cls(index=index, shape=(bsz, length), allowed_keys=real[:, None, None, :], lengths=lengths)
 
     def gather(self, x: Tensor) -> Tensor:
         """(B, L, ...) -> (N, ...)."""
@@ -115,6 +177,31 @@ class TokenRows:
         """(N, ...) -> (B, L, ...), zeros at the padding."""
         flat = rows.new_zeros(self.shape[0] * self.shape[1], *rows.shape[1:])
         return flat.index_copy(0, self.index, rows).reshape(*self.shape, *rows.shape[1:])
+
+    def length_groups(self, call_cost: int = GROUP_CALL_COST) -> GroupedRows:
+        """The rows as :class:`GroupedRows` (groups from :func:`length_partition`). Built once per batch
+        and reused by every layer."""
+        if self._groups is None:
+            starts = [0]
+            for n in self.lengths:
+                starts.append(starts[-1] + n)
+            groups, source, destination = [], [], [0] * starts[-1]
+            for members in length_partition(self.lengths, call_cost):
+                width = max(self.lengths[s] for s in members)
+                for s in members:
+                    slot = len(source)
+                    destination[starts[s] : starts[s + 1]] = range(slot, slot + self.lengths[s])
+                    source += [*range(starts[s], starts[s + 1]), *[starts[-1]] * (width - self.lengths[s])]
+                allowed = None
+                if any(self.lengths[s] < width for s in members):
+                    counts = torch.tensor([self.lengths[s] for s in members], device=self.index.device)
+                    allowed = (torch.arange(width, device=counts.device) < counts[:, None])[:, None, None, :]
+                groups.append(LengthGroup(len(members), width, allowed))
+            device = self.index.device
+            self._groups = GroupedRows(
+                groups, torch.tensor(source, device=device), torch.tensor(destination, device=device)
+            )
+        return self._groups
 
 
 def project_rows(attn: nn.MultiheadAttention, x: Tensor, parts: str, rows: TokenRows) -> list[Tensor]:
@@ -127,18 +214,40 @@ def project_rows(attn: nn.MultiheadAttention, x: Tensor, parts: str, rows: Token
     return list(heads_first.unbind(0))
 
 
-def row_self_attention(attn: nn.MultiheadAttention, x: Tensor, qk: Tensor, rows: TokenRows) -> Tensor:
+def row_self_attention(
+    attn: nn.MultiheadAttention, x: Tensor, qk: Tensor, rows: TokenRows, by_length: bool | None = None
+) -> Tensor:
     """``attn(qk, qk, x)`` over the real tokens only, with ``attn``'s parameters.
 
-    The in- and out-projections run on the N rows; the attention itself on the padded layout with the
-    padding masked as keys, as ``nn.MultiheadAttention(..., key_padding_mask=...)`` computes it (dropout on
-    the attention weights in training). Args: x (N, D) values' input, qk (N, D) queries' and keys' input
-    (e.g. with positions added). Returns (N, D).
+    The in- and out-projections run on the N rows; the attention itself, with the padding masked as keys as
+    ``nn.MultiheadAttention(..., key_padding_mask=...)`` computes it (dropout on the attention weights in
+    training), either in one call over the padded layout or per :class:`LengthGroup` (``by_length``; default:
+    per group on CPU, see the module docstring). Args: x (N, D)
+    values' input, qk (N, D) queries' and keys' input (e.g. with positions added). Returns (N, D).
     """
-    q, k = project_rows(attn, qk, "qk", rows)
-    (v,) = project_rows(attn, x, "v", rows)
-    out = F.scaled_dot_product_attention(
-        q, k, v, attn_mask=rows.allowed_keys, dropout_p=attn.dropout if attn.training else 0.0
+    dropout = attn.dropout if attn.training else 0.0
+    if by_length is None:
+        by_length = x.device.type == "cpu"
+    if not by_length:
+        q, k = project_rows(attn, qk, "qk", rows)
+        (v,) = project_rows(attn, x, "v", rows)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=rows.allowed_keys, dropout_p=dropout)
+        out = rows.gather(out.transpose(1, 2).flatten(2))
+        return F.linear(out, attn.out_proj.weight, attn.out_proj.bias)
+    dim, heads = attn.embed_dim, attn.num_heads
+    grouped = rows.length_groups()
+    projected = torch.cat(
+        [F.linear(qk, *in_projection(attn, "qk")), F.linear(x, *in_projection(attn, "v"))], -1
     )
-    out = rows.gather(out.transpose(1, 2).flatten(2))
+    # One gather into every group's layout (padding reads the appended zero row), one gather back.
+    slots = F.pad(projected, (0, 0, 0, 1)).index_select(0, grouped.source)
+    outs, start = [], 0
+    for group in grouped.groups:
+        size = group.samples * group.width
+        layout = slots[start : start + size].view(group.samples, group.width, 3, heads, dim // heads)
+        q, k, v = layout.permute(2, 0, 3, 1, 4).unbind(0)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=group.allowed_keys, dropout_p=dropout)
+        outs.append(out.transpose(1, 2).reshape(size, dim))
+        start += size
+    out = torch.cat(outs).index_select(0, grouped.destination)
     return F.linear(out, attn.out_proj.weight, attn.out_proj.bias)
