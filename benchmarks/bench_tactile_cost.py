@@ -16,7 +16,7 @@ episode reference is captured once, as in a rollout). Variants run once per roun
 (``benchmarks/timing.py``); the tables report medians and ratios.
 
     python benchmarks/bench_tactile_cost.py --dataset-root outputs/bench/data/LiftBottle-v0_150ep_seed0 \\
-        --config configs/caat_act_cpu.json [--batch 16] [--rounds 15] [--set tactile_token_grid=[4,4]]
+        --config configs/caat_act_cpu.json [--batch 16] [--rounds 15] [--set tactile_token_grid=[4,4]] [--one-call]
 
 With ``--set freeze_tactile_encoder=true cache_tactile_features=true`` the feature cache is filled over every
 timed batch first, so the train steps measure a later epoch (every frame cached).
@@ -39,9 +39,14 @@ from policy_setup import argument_parser, build, policy_fields
 from timing import run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
+from lerobot_caat.core import token_packing
 from lerobot_caat.core.tactile_tokenizer import CAATModule
+from lerobot_caat.policies.caat_act import modeling_caat_act as caat_act_modeling
 
 FUSIONS = ("concat", "gate", "caat")
+# Suffix of the variants whose encoder attention is one call over the padded layout (``--one-call``).
+ONE_CALL = "(one padded call)"
+default_attention = token_packing.row_self_attention
 
 
 def draw_batches(ds: LeRobotDataset, batch_size: int, count: int, seed: int) -> list[dict]:
@@ -82,6 +87,12 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--fusions", nargs="*", default=list(FUSIONS), choices=FUSIONS)
     ap.add_argument("--json", default=None, help="also write the medians to this file")
+    ap.add_argument(
+        "--one-call",
+        action="store_true",
+        help="also time each tactile fusion with caat_act's encoder attention as one padded call instead of "
+        "per length group (the form before length groups), in the same process",
+    )
     args = ap.parse_args()
 
     policy_json = policy_fields(args.config, args.set)
@@ -117,6 +128,8 @@ def main() -> None:
     keep_ratios = []
     optims = {name: torch.optim.AdamW(p.parameters(), lr=1e-5) for name, (p, _) in policies.items()}
     variants_of = {"camera only": "camera only", **{f: "tactile" for f in args.fusions}}
+    if args.one_call:
+        variants_of |= {f"{f} {ONE_CALL}": "tactile" for f in args.fusions}
     counters = {name: 0 for name in variants_of}
     frame_counters = {name: 0 for name in variants_of}
 
@@ -124,7 +137,9 @@ def main() -> None:
         owner = variants_of[name]
         policy = policies[owner][0]
         if owner == "tactile":
-            policy.config.fusion = name
+            policy.config.fusion = name.removesuffix(f" {ONE_CALL}")
+            one_call = functools.partial(token_packing.row_self_attention, by_length=False)
+            caat_act_modeling.row_self_attention = one_call if name.endswith(ONE_CALL) else default_attention
         return owner, policy
 
     def train_step(name: str) -> None:
