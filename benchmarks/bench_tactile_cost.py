@@ -41,12 +41,11 @@ from timing import run_interleaved, timed
 import lerobot_caat  # noqa: F401
 from lerobot_caat.core import token_packing
 from lerobot_caat.core.tactile_tokenizer import CAATModule
-from lerobot_caat.policies.caat_act import modeling_caat_act as caat_act_modeling
 
 FUSIONS = ("concat", "gate", "caat")
 # Suffix of the variants whose encoder attention is one call over the padded layout (``--one-call``).
 ONE_CALL = "(one padded call)"
-default_attention = token_packing.row_self_attention
+default_devices = token_packing.BY_LENGTH_DEVICES
 
 
 def draw_batches(ds: LeRobotDataset, batch_size: int, count: int, seed: int) -> list[dict]:
@@ -90,7 +89,7 @@ def main() -> None:
     ap.add_argument(
         "--one-call",
         action="store_true",
-        help="also time each tactile fusion with caat_act's encoder attention as one padded call instead of "
+        help="also time each tactile fusion with the packed real-row attention as one padded call instead of "
         "per length group (the form before length groups), in the same process",
     )
     args = ap.parse_args()
@@ -138,8 +137,8 @@ def main() -> None:
         policy = policies[owner][0]
         if owner == "tactile":
             policy.config.fusion = name.removesuffix(f" {ONE_CALL}")
-            one_call = functools.partial(token_packing.row_self_attention, by_length=False)
-            caat_act_modeling.row_self_attention = one_call if name.endswith(ONE_CALL) else default_attention
+            # TokenRows read this when a batch is packed: empty = one padded call on every device.
+            token_packing.BY_LENGTH_DEVICES = frozenset() if name.endswith(ONE_CALL) else default_devices
         return owner, policy
 
     def train_step(name: str) -> None:

@@ -107,9 +107,22 @@ def _assert_same_training(policy, batch: dict, double: bool = False) -> None:
         )
 
 
+# The real-row attention's two forms (per length group, CPU's default; one padded call, other devices'):
+# both on the batch with padding, so that the CPU suite checks the form it does not run by default.
+PATTERN_AND_ATTENTION = [("-qa", "by_length"), ("-qa", "one_call"), ("---", "by_length")]
+
+
+def use_attention_form(monkeypatch, attention: str) -> None:
+    from lerobot_caat.core import token_packing
+
+    if attention == "one_call":
+        monkeypatch.setattr(token_packing, "BY_LENGTH_DEVICES", frozenset())
+
+
 @pytest.mark.parametrize("fusion", ["caat", "concat", "gate"])
-@pytest.mark.parametrize("pattern", ["-qa", "---"])
-def test_caat_act_packed_equals_unpacked(fusion, pattern):
+@pytest.mark.parametrize(("pattern", "attention"), PATTERN_AND_ATTENTION)
+def test_caat_act_packed_equals_unpacked(fusion, pattern, attention, monkeypatch):
+    use_attention_form(monkeypatch, attention)
     policy = act_policy(fusion=fusion, dropout=0.0, reference_mode="key", reference_keys=["ref_l", "ref_r"])
     batch = _touch(act_batch(3, references=True), pattern)
     _assert_same_training(policy, batch, double=True)
@@ -125,8 +138,9 @@ def test_caat_act_packed_equals_unpacked(fusion, pattern):
 
 
 @pytest.mark.parametrize("fusion", ["caat", "concat", "gate"])
-@pytest.mark.parametrize("pattern", ["-qa", "---"])
-def test_caat_diffusion_packed_equals_unpacked(fusion, pattern):
+@pytest.mark.parametrize(("pattern", "attention"), PATTERN_AND_ATTENTION)
+def test_caat_diffusion_packed_equals_unpacked(fusion, pattern, attention, monkeypatch):
+    use_attention_form(monkeypatch, attention)
     from caat_diffusion_test_utils import model_batch, tiny_config
 
     from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import CAATDiffusionPolicy

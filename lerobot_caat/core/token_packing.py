@@ -138,6 +138,8 @@ def length_partition(lengths: list[int], call_cost: int) -> list[list[int]]:
 # Per-call cost of an attention call with dropout, in (query, key) pairs of attention area (CPU, measured
 # with benchmarks/bench_encoder_rows.py): a group is split off when it saves more area than this.
 GROUP_CALL_COST = 4096
+# Devices on which :class:`TokenRows` attention runs per length group by default (see the module docstring).
+BY_LENGTH_DEVICES = frozenset({"cpu"})
 
 
 @dataclass
@@ -158,6 +160,8 @@ class TokenRows:
     allowed_keys: Tensor
     # Real tokens per sample (B host ints, in batch order).
     lengths: list[int]
+    # Attention per :class:`LengthGroup` (True) or as one call over the padded layout.
+    by_length: bool = True
     _groups: GroupedRows | None = field(default=None, repr=False)
 
     @classmethod
@@ -167,7 +171,13 @@ class TokenRows:
         real = ~key_padding_mask
         lengths = real.sum(dim=1).tolist()
         index = real.reshape(-1).nonzero().squeeze(1)
-        return cls(index=index, shape=(bsz, length), allowed_keys=real[:, None, None, :], lengths=lengths)
+        return cls(
+            index=index,
+            shape=(bsz, length),
+            allowed_keys=real[:, None, None, :],
+            lengths=lengths,
+            by_length=key_padding_mask.device.type in BY_LENGTH_DEVICES,
+        )
 
     def gather(self, x: Tensor) -> Tensor:
         """(B, L, ...) -> (N, ...)."""
@@ -204,41 +214,25 @@ class TokenRows:
         return self._groups
 
 
+def heads_first(projected: Tensor, parts: int, heads: int) -> list[Tensor]:
+    """(B, L, parts * D) projections -> one (B, heads, L, head_dim) tensor per part."""
+    split = projected.unflatten(-1, (parts, heads, projected.shape[-1] // (parts * heads)))
+    return list(split.permute(2, 0, 3, 1, 4).unbind(0))
+
+
 def project_rows(attn: nn.MultiheadAttention, x: Tensor, parts: str, rows: TokenRows) -> list[Tensor]:
     """(N, D) real tokens through ``attn``'s in-projections for ``parts`` (a contiguous run of ``"qkv"``), one
     matmul, then scattered to the padded layout: one (B, heads, L, head_dim) tensor per part (zeros at the
     padding)."""
-    heads = attn.num_heads
-    projected = rows.scatter(F.linear(x, *in_projection(attn, parts)))  # (B, L, len(parts) * D)
-    heads_first = projected.unflatten(-1, (len(parts), heads, attn.embed_dim // heads)).permute(2, 0, 3, 1, 4)
-    return list(heads_first.unbind(0))
+    return heads_first(rows.scatter(F.linear(x, *in_projection(attn, parts))), len(parts), attn.num_heads)
 
 
-def row_self_attention(
-    attn: nn.MultiheadAttention, x: Tensor, qk: Tensor, rows: TokenRows, by_length: bool | None = None
-) -> Tensor:
-    """``attn(qk, qk, x)`` over the real tokens only, with ``attn``'s parameters.
-
-    The in- and out-projections run on the N rows; the attention itself, with the padding masked as keys as
-    ``nn.MultiheadAttention(..., key_padding_mask=...)`` computes it (dropout on the attention weights in
-    training), either in one call over the padded layout or per :class:`LengthGroup` (``by_length``; default:
-    per group on CPU, see the module docstring). Args: x (N, D)
-    values' input, qk (N, D) queries' and keys' input (e.g. with positions added). Returns (N, D).
-    """
-    dropout = attn.dropout if attn.training else 0.0
-    if by_length is None:
-        by_length = x.device.type == "cpu"
-    if not by_length:
-        q, k = project_rows(attn, qk, "qk", rows)
-        (v,) = project_rows(attn, x, "v", rows)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=rows.allowed_keys, dropout_p=dropout)
-        out = rows.gather(out.transpose(1, 2).flatten(2))
-        return F.linear(out, attn.out_proj.weight, attn.out_proj.bias)
-    dim, heads = attn.embed_dim, attn.num_heads
+def attention_by_length(projected: Tensor, rows: TokenRows, heads: int, dropout: float) -> Tensor:
+    """Self-attention of the real rows per :class:`LengthGroup`: (N, 3D) projected queries | keys | values
+    -> (N, D) attention output (before the output projection), what one call over the padded layout with
+    the padding masked as keys computes."""
+    dim = projected.shape[-1] // 3
     grouped = rows.length_groups()
-    projected = torch.cat(
-        [F.linear(qk, *in_projection(attn, "qk")), F.linear(x, *in_projection(attn, "v"))], -1
-    )
     # One gather into every group's layout (padding reads the appended zero row), one gather back.
     slots = F.pad(projected, (0, 0, 0, 1)).index_select(0, grouped.source)
     outs, start = [], 0
@@ -249,5 +243,29 @@ def row_self_attention(
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=group.allowed_keys, dropout_p=dropout)
         outs.append(out.transpose(1, 2).reshape(size, dim))
         start += size
-    out = torch.cat(outs).index_select(0, grouped.destination)
+    return torch.cat(outs).index_select(0, grouped.destination)
+
+
+def row_self_attention(
+    attn: nn.MultiheadAttention, x: Tensor, qk: Tensor, rows: TokenRows, by_length: bool | None = None
+) -> Tensor:
+    """``attn(qk, qk, x)`` over the real tokens only, with ``attn``'s parameters.
+
+    The in- and out-projections run on the N rows; the attention itself, with the padding masked as keys as
+    ``nn.MultiheadAttention(..., key_padding_mask=...)`` computes it (dropout on the attention weights in
+    training), either in one call over the padded layout or per :class:`LengthGroup` (``by_length``; default:
+    ``rows.by_length``). Args: x (N, D) values' input, qk (N, D) queries' and keys' input (e.g. with
+    positions added). Returns (N, D).
+    """
+    dropout = attn.dropout if attn.training else 0.0
+    if not (rows.by_length if by_length is None else by_length):
+        q, k = project_rows(attn, qk, "qk", rows)
+        (v,) = project_rows(attn, x, "v", rows)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=rows.allowed_keys, dropout_p=dropout)
+        out = rows.gather(out.transpose(1, 2).flatten(2))
+    else:
+        projected = torch.cat(
+            [F.linear(qk, *in_projection(attn, "qk")), F.linear(x, *in_projection(attn, "v"))], -1
+        )
+        out = attention_by_length(projected, rows, attn.num_heads, dropout)
     return F.linear(out, attn.out_proj.weight, attn.out_proj.bias)

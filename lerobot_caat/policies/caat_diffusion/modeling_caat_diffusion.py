@@ -57,12 +57,19 @@ from lerobot_caat.core.constants import (
 from lerobot_caat.core.fusion import (
     ModalityLayout,
     attention_projections,
+    in_projection,
     projected_attention,
     scales_for,
 )
 from lerobot_caat.core.policy_mixin import CAATHandoff, CAATPolicyMixin, TactileInputs, record_tactile_state
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens, sincos_2d
-from lerobot_caat.core.token_packing import TokenRows, project_rows, tactile_sequence
+from lerobot_caat.core.token_packing import (
+    TokenRows,
+    attention_by_length,
+    heads_first,
+    project_rows,
+    tactile_sequence,
+)
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig
 
 
@@ -178,8 +185,14 @@ class DenoiserLayer(FeedForwardBlock):
         """:meth:`forward_prefix` on the (N, D) real tokens of a packed batch: projections and feed-forward
         run on the rows only; keys/values come back in the padded layout (zeros at the padding, which is
         masked as keys), the next prefix as (N, D) rows."""
-        q, k, v = project_rows(self.self_attn, self.norm1(prefix), "qkv", rows)
-        return (k, v), self.residual(prefix, rows.gather(self._attend(q, k, v, key_padding_mask)))
+        attn = self.self_attn
+        if not rows.by_length:
+            q, k, v = project_rows(attn, self.norm1(prefix), "qkv", rows)
+            return (k, v), self.residual(prefix, rows.gather(self._attend(q, k, v, key_padding_mask)))
+        qkv = F.linear(self.norm1(prefix), *in_projection(attn, "qkv"))  # (N, 3D)
+        attended = attention_by_length(qkv, rows, attn.num_heads, attn.dropout if attn.training else 0.0)
+        k, v = heads_first(rows.scatter(qkv[:, attn.embed_dim :]), 2, attn.num_heads)
+        return (k, v), self.residual(prefix, F.linear(attended, attn.out_proj.weight, attn.out_proj.bias))
 
     def forward_suffix(
         self, suffix: Tensor, prefix_kv: tuple[Tensor, Tensor], key_padding_mask: Tensor | None
