@@ -135,8 +135,9 @@ def length_partition(lengths: list[int], call_cost: int) -> list[list[int]]:
     return groups[::-1]
 
 
-# Per-call cost of an attention call with dropout, in (query, key) pairs of attention area (CPU, measured
-# with benchmarks/bench_encoder_rows.py): a group is split off when it saves more area than this.
+# What one more attention call is taken to cost, in (query, key) pairs of attention area: a group is split
+# off when it saves more area than this. Chosen, not tuned (the area of one 64-token sample); on the CPU
+# preset's batches it gives 2-4 groups, and any value is exact (benchmarks/bench_encoder_rows.py times it).
 GROUP_CALL_COST = 4096
 # Devices on which :class:`TokenRows` attention runs per length group by default (see the module docstring).
 BY_LENGTH_DEVICES = frozenset({"cpu"})
