@@ -183,8 +183,9 @@ class DenoiserLayer(FeedForwardBlock):
         self, prefix: Tensor, rows: TokenRows, key_padding_mask: Tensor
     ) -> tuple[tuple[Tensor, Tensor], Tensor]:
         """:meth:`forward_prefix` on the (N, D) real tokens of a packed batch: projections and feed-forward
-        run on the rows only; keys/values come back in the padded layout (zeros at the padding, which is
-        masked as keys), the next prefix as (N, D) rows."""
+        run on the rows only, the attention per length group where ``rows.by_length`` (CPU); keys/values come
+        back in the padded layout (zeros at the padding, which is masked as keys) for the action tokens, the
+        next prefix as (N, D) rows."""
         attn = self.self_attn
         if not rows.by_length:
             q, k, v = project_rows(attn, self.norm1(prefix), "qkv", rows)
