@@ -286,17 +286,15 @@ def test_attention_per_length_group_equals_one_call_over_the_padded_layout(call_
     padding[1, [1, 4, 5]] = True  # padding in the middle
     padding[3, 1:] = True  # 1 real token
     padding[4, 2:7] = True
-    rows = TokenRows.from_padding(padding)
+    rows = TokenRows.from_padding(padding, call_cost=call_cost)
     n = int((~padding).sum())
     x = torch.randn(n, 16, dtype=torch.float64, requires_grad=True)
     qk = torch.randn(n, 16, dtype=torch.float64, requires_grad=True)
     weights = torch.randn(n, 16, dtype=torch.float64)
     results = []
     for by_length in (False, True):
-        rows._groups = None
         x.grad = qk.grad = None
         attn.zero_grad()
-        rows.length_groups(call_cost)
         out = row_self_attention(attn, x, qk, rows, by_length=by_length)
         (out * weights).sum().backward()
         results.append(

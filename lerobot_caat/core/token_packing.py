@@ -163,10 +163,12 @@ class TokenRows:
     lengths: list[int]
     # Attention per :class:`LengthGroup` (True) or as one call over the padded layout.
     by_length: bool = True
+    # Per-call cost for :func:`length_partition` (the groups are built once, with this cost).
+    call_cost: int = GROUP_CALL_COST
     _groups: GroupedRows | None = field(default=None, repr=False)
 
     @classmethod
-    def from_padding(cls, key_padding_mask: Tensor) -> TokenRows:
+    def from_padding(cls, key_padding_mask: Tensor, call_cost: int = GROUP_CALL_COST) -> TokenRows:
         """From a (B, L) mask, True for padding (ignored keys). Costs one host sync (the per-sample counts)."""
         bsz, length = key_padding_mask.shape
         real = ~key_padding_mask
@@ -178,6 +180,7 @@ class TokenRows:
             allowed_keys=real[:, None, None, :],
             lengths=lengths,
             by_length=key_padding_mask.device.type in BY_LENGTH_DEVICES,
+            call_cost=call_cost,
         )
 
     def gather(self, x: Tensor) -> Tensor:
@@ -189,7 +192,7 @@ class TokenRows:
         flat = rows.new_zeros(self.shape[0] * self.shape[1], *rows.shape[1:])
         return flat.index_copy(0, self.index, rows).reshape(*self.shape, *rows.shape[1:])
 
-    def length_groups(self, call_cost: int = GROUP_CALL_COST) -> GroupedRows:
+    def length_groups(self) -> GroupedRows:
         """The rows as :class:`GroupedRows` (groups from :func:`length_partition`). Built once per batch
         and reused by every layer."""
         if self._groups is None:
@@ -197,7 +200,7 @@ class TokenRows:
             for n in self.lengths:
                 starts.append(starts[-1] + n)
             groups, source, destination = [], [], [0] * starts[-1]
-            for members in length_partition(self.lengths, call_cost):
+            for members in length_partition(self.lengths, self.call_cost):
                 width = max(self.lengths[s] for s in members)
                 for s in members:
                     slot = len(source)
