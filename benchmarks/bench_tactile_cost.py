@@ -153,15 +153,17 @@ def main() -> None:
         if name == "caat" and "tactile_keep_ratio" in metrics:
             keep_ratios.append(metrics["tactile_keep_ratio"])
 
-    def chunk(name: str) -> None:
-        # One chunk prediction on the next frame of the replayed episode (reference captured at its start).
+    def chunk(name: str) -> float:
+        # One chunk prediction (preprocessor included) on the next frame of the replayed episode (reference
+        # captured at its start). The switch to eval mode after the last training step is not timed: in a
+        # rollout the policy already is in eval mode.
         owner, policy = use(name)
         policy.eval()
         i = frame_counters[name] % len(frames)
         frame_counters[name] += 1
         if i == 0:
             policy.reset()
-        policy.predict_action_chunk(policies[owner][1](dict(frames[i])))
+        return timed(lambda: policy.predict_action_chunk(policies[owner][1](dict(frames[i]))), sync)()
 
     def preprocess(owner: str) -> None:
         policies[owner][1](dict(raw[counters[owner] % n_batches]))
@@ -170,7 +172,7 @@ def main() -> None:
     variants = {}
     for name in variants_of:
         variants[f"{name} | train"] = timed(functools.partial(train_step, name), sync)
-        variants[f"{name} | chunk"] = timed(functools.partial(chunk, name), sync)
+        variants[f"{name} | chunk"] = functools.partial(chunk, name)
     for owner in policies:
         counters.setdefault(owner, 0)
         variants[f"{owner} | preprocess"] = timed(functools.partial(preprocess, owner), sync)

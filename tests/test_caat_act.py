@@ -605,3 +605,25 @@ def test_policy_prepares_raw_tactile_when_the_processor_step_did_not_run(caplog)
     assert torch.equal(from_raw.reference, from_prepared.reference)
     policy.reset()
     assert policy.predict_action_chunk(raw).shape == (2, 4, 4)
+
+
+@pytest.mark.parametrize("frozen", [False, True])
+def test_mode_switches_set_the_flags_nn_module_train_sets(frozen):
+    # CAATPolicyMixin.train skips the walk when every module already is in the mode; the flags after any
+    # sequence of switches must be those nn.Module.train leaves (a frozen encoder stays in eval mode).
+    policy, reference = make_policy(freeze_tactile_encoder=frozen), make_policy(freeze_tactile_encoder=frozen)
+    backbone = policy.model.caat.encoder.backbone
+    for mode in (True, False, False, True, True, False, True):
+        policy.train(mode)
+        torch.nn.Module.train(reference, mode)
+        assert [m.training for m in policy.modules()] == [m.training for m in reference.modules()]
+        assert backbone.training == (mode and not frozen)
+    # A redundant switch (what select_action does every step) does not walk the modules again.
+    policy.eval()
+    walks = []
+    policy.model.train = lambda mode=True: walks.append(mode)
+    policy.eval()
+    policy.predict_action_chunk(make_batch(b=1))
+    assert walks == []
+    policy.train()
+    assert walks == [True]

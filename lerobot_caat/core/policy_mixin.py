@@ -103,6 +103,18 @@ class CAATPolicyMixin:
         """Forget the episode's reference: the next observation becomes T_ref (first_frame mode)."""
         self._episode_reference.reset()
 
+    def train(self, mode: bool = True):
+        """``nn.Module.train``, skipped when every submodule already is in ``mode``.
+
+        LeRobot's ``select_action`` and ``predict_action_chunk`` call ``self.eval()`` on every call; walking
+        the ~150-170 modules of the CPU preset to set a flag they already hold costs 0.3-0.4 ms each time
+        (docs/benchmarks.md, "Mode switches at inference"), as much as the rest of a batch-1 step between
+        chunks. Exact: the backbones' ``train`` overrides (ours, LeRobot's PI0) only set ``training`` flags.
+        """
+        if all(module.training == mode for module in self.modules()):
+            return self
+        return super().train(mode)
+
     # ------------------------------------------------------------------------------------------
     # Inputs
     # ------------------------------------------------------------------------------------------
