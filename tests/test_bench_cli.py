@@ -255,4 +255,4 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     # then the other grid's other methods of the same task and budget
     assert "| LiftBottle-v0 | 2 | CAAT (numerical) + DTM | Camera + state (no touch) | 5 |" in section
     base = sum(not e["success"] for e in episodes) / len(episodes)  # the original cell's success
-    assert f"| {100 * (1 - 2 * base):+.1f} |" in row and row.endswith("| 4 |") and "| 5 |" in row
+    assert f"| {100 * (1 - 2 * base):+.1f} |" in row and row.endswith("| 4 |  |") and "| 5 |" in row

@@ -234,7 +234,7 @@ def test_paired_differences_use_only_the_training_seeds_both_methods_have(tmp_pa
     report = write_report(tmp_path)
     section = report.split("## Paired differences (same evaluation episodes")[1].split("##")[0]
     row = next(line for line in section.splitlines() if "| CAAT (numerical) + DTM | Concat + DTM |" in line)
-    assert f"| 1000 | {expected:+.1f} |" in row and row.endswith("| 200 |")
+    assert f"| 1000 | {expected:+.1f} |" in row and row.endswith("| 200 |  |")  # one seed: no per-seed column
 
 
 def test_differences_pooled_over_tasks_are_the_mean_of_the_tasks_paired_differences(tmp_path):
@@ -440,3 +440,30 @@ def test_outcome_table_counts_each_way_an_episode_ended_per_method():
     assert "| LiftBottle-v0: demos | method | episodes | success | crushed | dropped | timeout |" in lines
     camera = lines.index("| 100 | Camera + state (no touch) | 2 | 0.0 | 50.0 | 50.0 | 0.0 |")
     assert lines[camera + 1] == "| 100 | Concat + DTM | 4 | 50.0 | 25.0 | 0.0 | 25.0 |"
+
+
+def test_paired_differences_per_training_seed_are_each_seeds_own_paired_difference(tmp_path):
+    """Committed cpu_main LiftBottle cells of CAAT and concat, seeds 1000 and 1001: the per-seed column holds
+    each seed's paired difference alone, and (same 200 episodes per seed) their mean is the pooled row."""
+    import shutil
+    from pathlib import Path
+
+    from lerobot_caat.bench.report import CellResult, write_report
+
+    src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_main" / "cells"
+    (tmp_path / "cells").mkdir()
+    per_seed = {}
+    for seed in (1000, 1001):
+        scores = []
+        for method in ("caat_numerical_dtm", "concat_dtm"):
+            name = f"LiftBottle-v0__{method}__100demos__seed{seed}.json"
+            shutil.copy(src / name, tmp_path / "cells" / name)
+            scores.append(CellResult(json.loads((src / name).read_text())).episode_scores())
+        assert sorted(scores[0]) == sorted(scores[1]) and len(scores[0]) == 200
+        per_seed[seed] = 100 * sum(scores[0][e] - scores[1][e] for e in scores[0]) / 200
+    report = write_report(tmp_path)
+    section = report.split("## Paired differences (same evaluation episodes")[1].split("##")[0]
+    row = next(line for line in section.splitlines() if "| CAAT (numerical) + DTM | Concat + DTM |" in line)
+    assert row.endswith(f"| 200 | 1000: {per_seed[1000]:+.1f}, 1001: {per_seed[1001]:+.1f} |")
+    pooled = float(row.split("|")[6])
+    assert abs(pooled - (per_seed[1000] + per_seed[1001]) / 2) < 0.051

@@ -331,8 +331,8 @@ def comparison_table(groups: dict, baseline: Path) -> list[str]:
         f"## Paired differences against grid `{baseline.name}` (same task, budget and episodes)",
         "",
         f"| task | demos | method | minus (`{baseline.name}`) | training seeds | this grid % | `{baseline.name}` % | "
-        "difference (points) | 95% interval | episodes |",
-        "|---|---:|---|---|---|---:|---:|---:|---|---:|",
+        "difference (points) | 95% interval | episodes | per training seed |",
+        "|---|---:|---|---|---|---:|---:|---:|---|---:|---|",
     ]
     order = method_order(METHODS).index
     pairs = [
@@ -354,12 +354,13 @@ def comparison_table(groups: dict, baseline: Path) -> list[str]:
             f"| {task} | {demos} | {METHODS[method][0]} | {METHODS[base[2]][0]} | "
             f"{', '.join(map(str, train_seeds))} | {_pct(statistics.mean(xa))} | "
             f"{_pct(statistics.mean(xb))} | {100 * mean:+.1f} | "
-            f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(xa)} |"
+            f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(xa)} | "
+            f"{per_seed_differences(groups[key], other[base], train_seeds)} |"
         )
     if not rows:
         return [
             *lines,
-            f"| no finished cell of `{baseline.name}` matches this grid's cells | | | | | | | | | |",
+            f"| no finished cell of `{baseline.name}` matches this grid's cells | | | | | | | | | | |",
         ]
     return lines + rows
 
@@ -399,6 +400,21 @@ def _paired_scores(
     sb = _pooled_scores([c for c in cells_b if c.data["cell"]["seed"] in common])
     episodes = sorted(set(sa) & set(sb))
     return sorted(common), [sa[e] for e in episodes], [sb[e] for e in episodes]
+
+
+def per_seed_differences(cells_a: list[CellResult], cells_b: list[CellResult], seeds: list[int]) -> str:
+    """The paired difference on each common training seed alone (points), e.g. ``"1000: +8.5, 1001: +3.0"``:
+    whether a pooled difference is carried by every seed or by one. Empty for a single seed."""
+    if len(seeds) < 2:
+        return ""
+    parts = []
+    for seed in seeds:
+        _, xa, xb = _paired_scores(
+            [c for c in cells_a if c.data["cell"]["seed"] == seed],
+            [c for c in cells_b if c.data["cell"]["seed"] == seed],
+        )
+        parts.append(f"{seed}: {100 * paired_difference(xa, xb)[0]:+.1f}")
+    return ", ".join(parts)
 
 
 def across_tasks_table(
@@ -566,8 +582,9 @@ def write_report(
         "",
         "## Paired differences (same evaluation episodes, the training seeds both methods have)",
         "",
-        "| task | demos | method | minus | training seeds | difference (points) | 95% interval | episodes |",
-        "|---|---:|---|---|---|---:|---|---:|",
+        "| task | demos | method | minus | training seeds | difference (points) | 95% interval | episodes | "
+        "per training seed |",
+        "|---|---:|---|---|---|---:|---|---:|---|",
     ]
     by_setting: dict[tuple[str, int], list[str]] = defaultdict(list)
     for task, demos, method in groups:
@@ -580,7 +597,8 @@ def write_report(
         ordered = method_order(methods)
         for i, a in enumerate(ordered):
             for b in ordered[:i]:
-                paired = _paired_scores(groups[(task, demos, a)], groups[(task, demos, b)])
+                cells_a, cells_b = groups[(task, demos, a)], groups[(task, demos, b)]
+                paired = _paired_scores(cells_a, cells_b)
                 if paired is None:
                     continue
                 common, xa, xb = paired
@@ -589,7 +607,8 @@ def write_report(
                 lines.append(
                     f"| {task} | {demos} | {METHODS[a][0]} | {METHODS[b][0]} | "
                     f"{', '.join(map(str, common))} | {100 * mean:+.1f} | "
-                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(xa)} |"
+                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(xa)} | "
+                    f"{per_seed_differences(cells_a, cells_b, common)} |"
                 )
     lines += across_tasks_table(across_tasks)
 
