@@ -467,3 +467,28 @@ def test_paired_differences_per_training_seed_are_each_seeds_own_paired_differen
     assert row.endswith(f"| 200 | 1000: {per_seed[1000]:+.1f}, 1001: {per_seed[1001]:+.1f} |")
     pooled = float(row.split("|")[6])
     assert abs(pooled - (per_seed[1000] + per_seed[1001]) / 2) < 0.051
+
+
+def test_cells_table_shows_acts_l1_loss_and_the_total_loss_of_backbones_without_one(tmp_path):
+    """Committed cells: an ACT cell's row carries its l1_loss (not the total, which adds the KL term), a
+    Diffusion Policy cell's row its total loss (Diffusion Policy logs no l1_loss)."""
+    import shutil
+    from pathlib import Path
+
+    from lerobot_caat.bench.report import write_report
+
+    results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    act = results / "cpu_main" / "cells" / "LiftBottle-v0__camera_only__100demos__seed1000.json"
+    diffusion = (
+        results / "cpu_lift_diffusion" / "cells" / "LiftBottle-v0__camera_only__100demos__seed1000.json"
+    )
+    rows = {}
+    for name, src in (("act", act), ("diffusion", diffusion)):
+        (tmp_path / name / "cells").mkdir(parents=True)
+        shutil.copy(src, tmp_path / name / "cells" / src.name)
+        cells = write_report(tmp_path / name).split("## Cells")[1].split("##")[0]
+        rows[name] = next(line for line in cells.splitlines() if line.startswith(f"| {src.stem} |"))
+        last = json.loads(src.read_text())["train_log_tail"][-1].split()
+        rows[name + "_log"] = {f.split(":")[0]: f for f in last}
+    assert rows["act"].endswith(f"| {rows['act_log']['l1_loss']} |") and " loss:" not in rows["act"]
+    assert rows["diffusion"].endswith(f"| {rows['diffusion_log']['loss']} |")

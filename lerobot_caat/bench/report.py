@@ -556,10 +556,12 @@ def write_report(
             for s in c.data["checkpoints"]
         )
         last_log = (c.data.get("train_log_tail") or [""])[-1]
+        # ACT logs its reconstruction loss as l1_loss; Diffusion Policy and pi0 only the total loss.
+        loss_key = "l1_loss" if "l1_loss:" in last_log else "loss"
         keep = [
             f
             for f in last_log.split()
-            if f.split(":")[0] in ("l1_loss", "contact_accuracy", "tactile_keep_ratio")
+            if f.split(":")[0] in (loss_key, "contact_accuracy", "tactile_keep_ratio")
         ]
         lines.append(
             f"| {c.data['cell_id']} | {_pct(k / n)} | {_interval(lo, hi)} | {per_ckpt} | {' '.join(keep)} |"
