@@ -36,7 +36,7 @@ import torch
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from policy_setup import argument_parser, build, policy_fields
-from timing import run_interleaved, timed
+from timing import paired_ratio, run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
 from lerobot_caat.core import token_packing
@@ -203,12 +203,39 @@ def main() -> None:
             f"| {name} | {t:.1f} | {t / cam_train:.2f} | {t / bt:.3f} | {c:.2f} | {c / cam_chunk:.2f} | {c / bc:.3f} |"
         )
     print(
+        "\nPer round, paired (each variant's time over camera-only's in the same round): median [95% interval]"
+    )
+    print("| variant | train step vs camera | chunk B=1 vs camera |")
+    print("|---|---:|---:|")
+    paired = {}
+    for name in variants_of:
+        if name == "camera only":
+            continue
+        paired[name] = {
+            part: paired_ratio(samples[f"{name} | {part}"], samples[f"camera only | {part}"])
+            for part in ("train", "chunk")
+        }
+        cells = " | ".join(
+            "{:.3f} [{:.3f}, {:.3f}]".format(*paired[name][part]) for part in ("train", "chunk")
+        )
+        print(f"| {name} | {cells} |")
+    print(
         f"\npreprocessor per training batch: camera only {med['camera only | preprocess']:.1f} ms, "
         f"tactile {med['tactile | preprocess']:.1f} ms"
     )
     if args.json:
         Path(args.json).write_text(
-            json.dumps({"stamp": stamp, "commit": commit, "args": vars(args), "median_ms": med}, indent=1)
+            json.dumps(
+                {
+                    "stamp": stamp,
+                    "commit": commit,
+                    "args": vars(args),
+                    "median_ms": med,
+                    "paired_vs_camera": paired,
+                    "samples_s": samples,
+                },
+                indent=1,
+            )
         )
 
 

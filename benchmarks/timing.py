@@ -7,7 +7,9 @@ training step), hit every variant alike instead of always the one that comes nex
 
 from __future__ import annotations
 
+import math
 import random
+import statistics
 import time
 from collections.abc import Callable
 
@@ -42,3 +44,18 @@ def run_interleaved(
             if r >= warmup:
                 samples[name].append(elapsed)
     return samples
+
+
+def paired_ratio(a: list[float], b: list[float], z: float = 1.96) -> tuple[float, float, float]:
+    """Median over rounds of ``a[r] / b[r]`` (two variants timed in the same round) and a distribution-free
+    ~95% interval for that median (order statistics at n/2 -+ z sqrt(n)/2, normal approximation of the
+    binomial). Pairing by round cancels the drift that moves absolute times between rounds and processes."""
+    if len(a) != len(b) or not a:
+        raise ValueError(
+            f"paired_ratio needs two equally long, non-empty sample lists, got {len(a)} and {len(b)}."
+        )
+    ratios = sorted(x / y for x, y in zip(a, b, strict=True))
+    n = len(ratios)
+    lo = max(0, math.floor(n / 2 - z * math.sqrt(n) / 2) - 1)
+    hi = min(n - 1, math.ceil(n / 2 + z * math.sqrt(n) / 2) - 1)
+    return statistics.median(ratios), ratios[lo], ratios[hi]

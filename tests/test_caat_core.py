@@ -30,7 +30,7 @@ from lerobot_caat.core.fusion import (
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.core.reference import ReferenceFeatureCache
 from lerobot_caat.core.tactile_encoder import TactileEncoder
-from lerobot_caat.core.tactile_images import check_tactile_frame, prepare_tactile
+from lerobot_caat.core.tactile_images import all_finite, check_tactile_frame, prepare_tactile
 
 # ---------------------------------------------------------------------------------------------
 # Dynamic Tactile Masking
@@ -309,6 +309,27 @@ def test_bad_tactile_frames_name_the_key(frame, message):
     with pytest.raises((ValueError, TypeError)) as err:
         check_tactile_frame("observation.images.tactile_left", frame, channels=3)
     assert "observation.images.tactile_left" in str(err.value) and message in str(err.value)
+
+
+def test_all_finite_equals_isfinite_all_including_sums_that_overflow():
+    g = torch.Generator().manual_seed(0)
+    big = torch.finfo(torch.float32).max / 4
+    cases = [
+        torch.zeros(0),
+        torch.rand(2, 3, 8, 8, generator=g),
+        torch.full((16,), big),
+    ]  # last: sum overflows
+    cases += [torch.full((8,), 60000.0, dtype=torch.float16), torch.full((4,), -big, dtype=torch.float64)]
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        for _ in range(20):
+            x = torch.rand(2, 3, 8, 8, generator=g) * torch.randint(1, 4, (1,), generator=g).item() * big
+            x.view(-1)[torch.randint(0, x.numel(), (1,), generator=g)] = bad
+            cases.append(x)
+    both = torch.rand(16, generator=g)
+    both[3], both[7] = float("inf"), -float("inf")  # inf - inf: the sum is NaN
+    cases.append(both)
+    for x in cases:
+        assert all_finite(x) == bool(torch.isfinite(x).all()), x
 
 
 def _core_config(**overrides):

@@ -31,9 +31,19 @@ def check_tactile_frame(
             f"tactile key {key!r} has {frame.shape[-3]} channels, expected {channels} "
             f"(shape {tuple(frame.shape)}, expected (..., {channels}, H, W))."
         )
-    if check_finite and frame.is_floating_point() and not torch.isfinite(frame).all():
+    if check_finite and frame.is_floating_point() and not all_finite(frame):
         bad = (~torch.isfinite(frame)).sum().item()
         raise ValueError(f"tactile key {key!r} contains {bad} NaN/inf values.")
+
+
+def all_finite(values: Tensor) -> bool:
+    """Whether every value of a float tensor is finite; the result of ``torch.isfinite(values).all()``.
+
+    A sum is finite only if every term is (NaN propagates, inf stays inf, inf - inf is NaN), so a finite sum
+    settles it in one reduction, 4-40x faster than ``isfinite`` on a tactile frame on CPU (which runs on every
+    chunk at batch 1). A non-finite sum may be an overflow of large finite values: then every value is checked.
+    """
+    return bool(values.sum().isfinite()) or bool(torch.isfinite(values).all())
 
 
 def prepare_tactile(
