@@ -492,3 +492,28 @@ def test_cells_table_shows_acts_l1_loss_and_the_total_loss_of_backbones_without_
         rows[name + "_log"] = {f.split(":")[0]: f for f in last}
     assert rows["act"].endswith(f"| {rows['act_log']['l1_loss']} |") and " loss:" not in rows["act"]
     assert rows["diffusion"].endswith(f"| {rows['diffusion_log']['loss']} |")
+
+
+def test_dtm_plot_pairs_each_fusion_with_and_without_masking(tmp_path):
+    """Committed LiftBottle cells of concat with and without DTM (both seeds): the DTM figure is drawn (one
+    group, two bars), and a grid with only one side of the pair draws none."""
+    import shutil
+    from pathlib import Path
+
+    from lerobot_caat.bench.report import write_report
+
+    results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    sources = {
+        "concat_dtm": results / "cpu_main" / "cells",
+        "concat": results / "cpu_lift_variants" / "cells",
+    }
+    for name, methods in (("pair", ("concat_dtm", "concat")), ("one_side", ("concat_dtm",))):
+        (tmp_path / name / "cells").mkdir(parents=True)
+        for method in methods:
+            for seed in (1000, 1001):
+                cell = f"LiftBottle-v0__{method}__100demos__seed{seed}.json"
+                shutil.copy(sources[method] / cell, tmp_path / name / "cells" / cell)
+        write_report(tmp_path / name, figures=tmp_path / "figures" / name)
+    assert (tmp_path / "figures" / "pair" / "dtm_ablation.png").stat().st_size > 1000
+    assert (tmp_path / "figures" / "one_side" / "success_by_task.png").exists()
+    assert not (tmp_path / "figures" / "one_side" / "dtm_ablation.png").exists()

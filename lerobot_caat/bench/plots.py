@@ -49,6 +49,7 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
@@ -111,18 +112,51 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
         if without and (task, d, without) in groups
     ]
     if pairs:
-        fig, ax = plt.subplots(figsize=(1.6 * len(pairs) + 2, 3.6))
-        labels, vals, los, his, cols = [], [], [], [], []
-        for task, d, a, b in sorted(pairs):
-            for m in (b, a):
-                v, lo, hi = _pool(groups[(task, d, m)])
-                labels.append(f"{METHODS[m][0]}\n{task} {d}")
-                vals.append(v)
-                los.append(lo)
-                his.append(hi)
-                cols.append(color[m])
-        _bars(ax, labels, vals, los, his, cols)
-        ax.set_title("Dynamic Tactile Masking on / off")
+        # One group per fusion (and task / budget), its bars side by side: with DTM solid, without hatched.
+        fig, ax = plt.subplots(figsize=(1.5 * len(pairs) + 2.5, 3.8))
+        width = 0.38
+        for i, (task, d, a, b) in enumerate(
+            sorted(pairs, key=lambda p: (p[0], p[1], list(METHODS).index(p[2])))
+        ):
+            for offset, m, hatch in ((-width / 2, a, None), (width / 2, b, "//")):
+                cs = groups[(task, d, m)]
+                v, lo, hi = _pool(cs)
+                ax.bar(
+                    i + offset,
+                    100 * v,
+                    width,
+                    yerr=[[100 * max(0.0, v - lo)], [100 * max(0.0, hi - v)]],
+                    capsize=4,
+                    color=color[a],
+                    hatch=hatch,
+                    edgecolor="black",
+                    linewidth=0.6,
+                )
+                seeds = len({c.data["cell"]["seed"] for c in cs})
+                ax.text(
+                    i + offset,
+                    100 * hi + 1.5,
+                    f"{100 * v:.1f}\n({seeds}s)",
+                    ha="center",
+                    va="bottom",
+                    fontsize=7,
+                )
+        labels = [
+            f"{METHODS[a][0].removesuffix(' + DTM')}\n{task}, {d} demos"
+            for task, d, a, _ in sorted(pairs, key=lambda p: (p[0], p[1], list(METHODS).index(p[2])))
+        ]
+        ax.set_xticks(range(len(pairs)), labels, fontsize=8)
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("success %")
+        ax.legend(
+            handles=[
+                Patch(facecolor="white", edgecolor="black", label="with DTM"),
+                Patch(facecolor="white", edgecolor="black", hatch="//", label="without DTM"),
+            ],
+            fontsize=8,
+            loc="upper right",
+        )
+        ax.set_title("Dynamic Tactile Masking on / off (95% Wilson; s = training seeds)")
         save(fig, "dtm_ablation.png")
 
     # Touch use: peak vs required grip force per episode.
