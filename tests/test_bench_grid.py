@@ -517,3 +517,78 @@ def test_dtm_plot_pairs_each_fusion_with_and_without_masking(tmp_path):
     assert (tmp_path / "figures" / "pair" / "dtm_ablation.png").stat().st_size > 1000
     assert (tmp_path / "figures" / "one_side" / "success_by_task.png").exists()
     assert not (tmp_path / "figures" / "one_side" / "dtm_ablation.png").exists()
+
+
+def _synthetic_cell(task, method, seed, checkpoint_successes, n=100):
+    """A cell whose ranked checkpoints succeed on the first k of n episodes each."""
+    from lerobot_caat.bench.report import CellResult
+
+    checkpoints = {
+        str(300 * (i + 1)): {"episodes": [{"seed": e, "success": e < k} for e in range(n)]}
+        for i, k in enumerate(checkpoint_successes)
+    }
+    return CellResult(
+        {
+            "cell": {"task": task, "demos": 100, "method": method, "seed": seed},
+            "checkpoints": checkpoints,
+            "ranked_checkpoints": list(checkpoints),
+        }
+    )
+
+
+def test_variance_components_subtract_the_episode_noise_they_can_see():
+    """Nested successes (checkpoint 2 succeeds on every episode checkpoint 1 does, plus m more): d = m/n and the
+    episode variance of d is exactly var(m ones among n) / n; the seed term follows the same algebra."""
+    import statistics
+
+    from lerobot_caat.bench.variance import components, seed_aware_difference
+
+    n = 100
+    cells = {
+        ("T", 100, "concat_dtm"): {
+            1000: _synthetic_cell("T", "concat_dtm", 1000, [40, 50]),
+            1001: _synthetic_cell("T", "concat_dtm", 1001, [60, 60]),
+        },
+        ("T", 100, "camera_only"): {
+            1000: _synthetic_cell("T", "camera_only", 1000, [30, 30]),
+            1001: _synthetic_cell("T", "camera_only", 1001, [30, 30]),
+        },
+    }
+
+    def noise(m):  # variance of the mean of m ones and n - m zeros
+        return statistics.variance([1.0] * m + [0.0] * (n - m)) / n
+
+    ckpt_terms = [((0.1) ** 2 - noise(10)) / 2, 0.0, 0.0, 0.0]
+    var_ckpt = sum(ckpt_terms) / 4
+    # concat: seed means 0.45 (episodes < 40: 1, 40..49: 0.5) and 0.60; camera: equal seeds.
+    a = [1.0] * 40 + [0.5] * 10 + [0.0] * 50
+    b = [1.0] * 60 + [0.0] * 40
+    d_noise = statistics.variance([y - x for x, y in zip(a, b, strict=True)]) / n
+    seed_terms = [((0.15) ** 2 - d_noise - var_ckpt) / 2, (0.0 - 0.0 - var_ckpt) / 2]
+    comp = components(cells)
+    assert comp["df_ckpt"] == 4 and comp["df_seed"] == 2
+    assert abs(comp["var_ckpt"] - var_ckpt) < 1e-12
+    assert abs(comp["raw_var_seed"] - sum(seed_terms) / 2) < 1e-12
+    assert comp["var_seed"] == max(0.0, sum(seed_terms) / 2)
+
+    mean, report, wider, seeds = seed_aware_difference(cells, "T", 100, "concat_dtm", "camera_only", comp)
+    assert seeds == [1000, 1001] and abs(mean - (0.525 - 0.30)) < 1e-12
+    assert wider[0] < report[0] < mean < report[1] < wider[1]
+
+
+def test_variance_cli_reproduces_the_reports_intervals_and_widens_them(capsys):
+    """On the committed cpu_main cells the episode-only interval of the three-task mean is the report's pooled
+    row (-0.9 [-3.1, +1.4], docs/results.md), and the seed-and-checkpoint interval contains it."""
+    from pathlib import Path
+
+    from lerobot_caat.bench.variance import main
+
+    results = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_main"
+    main(["--results", str(results), "--pairs", "caat_numerical_dtm:concat_dtm"])
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| mean of 3 tasks"))
+    cells = [c.strip() for c in row.split("|")]
+    assert cells[4:6] == ["-0.9", "[-3.1, +1.4]"]
+    lo, hi = (float(x) for x in cells[6].strip("[]").split(","))
+    assert lo < -3.1 and hi > 1.4
+    with pytest.raises(SystemExit, match="unknown method 'nope'"):
+        main(["--results", str(results), "--pairs", "nope:concat_dtm"])

@@ -584,6 +584,9 @@ def write_report(
         "",
         "## Paired differences (same evaluation episodes, the training seeds both methods have)",
         "",
+        "Intervals are over evaluation episodes; checkpoint and seed noise comes on top (`python -m "
+        "lerobot_caat.bench.variance --results <this folder> ...` estimates it from the cells and widens them).",
+        "",
         "| task | demos | method | minus | training seeds | difference (points) | 95% interval | episodes | "
         "per training seed |",
         "|---|---:|---|---|---|---:|---|---:|---|",

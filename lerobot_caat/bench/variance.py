@@ -1,0 +1,196 @@
+"""How much of a grid's spread is training seeds and checkpoints, beyond the episodes: variance components
+from finished cells, and what they do to the paired differences the reports print.
+
+The reports' intervals are over evaluation episodes: each episode's score averages the method's training
+seeds and ranked checkpoints, so a different draw of training seeds is not in them. With 2 seeds per method
+a per-grid seed variance cannot be estimated from one method; pooled over every (task, method) of the grids
+given it can. For a cell (one training seed) with ranked checkpoints k1, k2 evaluated on the same N episodes:
+
+- checkpoint: d = r(k2) - r(k1); E[d^2] = 2 var_ckpt + var_e(y_k2 - y_k1) / N (the second term: episode
+  noise, estimated from the episodes themselves);
+- seed: D = mean_k r(seed b) - mean_k r(seed a) for the same method; E[D^2] = 2 var_seed + var_ckpt +
+  var_e(ybar_b - ybar_a) / N.
+
+Both are pooled (one degree of freedom per cell / per method) and truncated at 0. A paired difference
+between two methods with S seeds each then has, beside the report's episode variance, the seed-and-checkpoint
+variance 2 (var_seed + var_ckpt / C) / S. This script prints the components and, for the requested method
+pairs, the reports' interval next to one that adds that term (t quantile with the pooled degrees of freedom).
+
+    python -m lerobot_caat.bench.variance --results benchmarks/results/cpu_main benchmarks/results/cpu_lift_variants
+
+Assumptions, said plainly: one seed variance for every task and method (pooled), seed effects of different
+methods independent (a shared training seed number may correlate them; then the paired term is smaller), and
+the episode part of a difference held at its 2-seed value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+from lerobot_caat.bench.grid import METHODS
+from lerobot_caat.bench.report import CellResult, load_cells
+from lerobot_caat.bench.stats import paired_difference
+
+# Two-sided 95% t quantiles by degrees of freedom (normal beyond 30).
+_T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23}
+_T95 |= {11: 2.20, 12: 2.18, 13: 2.16, 14: 2.14, 15: 2.13, 16: 2.12, 17: 2.11, 18: 2.10, 19: 2.09, 20: 2.09}
+_T95 |= {25: 2.06, 30: 2.04}
+
+
+def t95(df: int) -> float:
+    if df <= 0:
+        raise ValueError(f"t95 needs at least one degree of freedom, got {df}.")
+    if df > 30:
+        return 1.96
+    return _T95.get(df) or _T95[min(k for k in _T95 if k >= df)]
+
+
+def checkpoint_rates(cell: CellResult) -> list[dict[int, float]]:
+    """Env seed -> success (0/1) per ranked checkpoint."""
+    return [{e["seed"]: float(e["success"]) for e in eps} for eps in cell.ranked_episodes()]
+
+
+def _var_mean_of_differences(a: dict[int, float], b: dict[int, float]) -> tuple[float, float]:
+    """(mean of b - a over the shared episodes, variance of that mean from the episodes)."""
+    if sorted(a) != sorted(b):
+        raise ValueError("cells compared must be evaluated on the same episodes (env seeds)")
+    diffs = [b[s] - a[s] for s in a]
+    return statistics.mean(diffs), statistics.variance(diffs) / len(diffs)
+
+
+def collect(results: list[Path]) -> dict[tuple[str, int, str], dict[int, CellResult]]:
+    """(task, demos, method) -> training seed -> cell; a cell found twice (pooled copies) is kept once."""
+    groups: dict[tuple[str, int, str], dict[int, CellResult]] = defaultdict(dict)
+    for folder in results:
+        cells = load_cells(folder)
+        if not cells:
+            raise FileNotFoundError(f"no finished cells under {folder / 'cells'}")
+        for cell in cells:
+            groups[cell.key].setdefault(cell.data["cell"]["seed"], cell)
+    return groups
+
+
+def components(groups, task: str | None = None) -> dict[str, float]:
+    """Pooled checkpoint and seed variances (fractions squared) of ``groups``' cells (of ``task`` only if
+    given), with their degrees of freedom and the raw (untruncated) seed estimate."""
+    if task is not None:
+        groups = {k: v for k, v in groups.items() if k[0] == task}
+    ckpt_terms, seed_terms = [], []
+    for seeds in groups.values():
+        for cell in seeds.values():
+            rates = checkpoint_rates(cell)
+            if len(rates) == 2:
+                d, noise = _var_mean_of_differences(rates[0], rates[1])
+                ckpt_terms.append((d * d - noise) / 2)
+    var_ckpt = max(0.0, statistics.mean(ckpt_terms)) if ckpt_terms else float("nan")
+    for seeds in groups.values():
+        if len(seeds) != 2:
+            continue
+        a, b = (seeds[s].episode_scores() for s in sorted(seeds))
+        d, noise = _var_mean_of_differences(a, b)
+        seed_terms.append((d * d - noise - var_ckpt) / 2)
+    raw_seed = statistics.mean(seed_terms) if seed_terms else float("nan")
+    return {
+        "var_ckpt": var_ckpt,
+        "var_seed": max(0.0, raw_seed) if seed_terms else float("nan"),
+        "raw_var_seed": raw_seed,
+        "df_ckpt": len(ckpt_terms),
+        "df_seed": len(seed_terms),
+    }
+
+
+def seed_aware_difference(groups, task, demos, a, b, comp, checkpoints=2):
+    """(mean difference a - b, report interval, interval with the seed-and-checkpoint term, seeds)."""
+    ca, cb = groups[(task, demos, a)], groups[(task, demos, b)]
+    common = sorted(set(ca) & set(cb))
+    if not common:
+        raise ValueError(f"{a} and {b} share no training seed on {task} / {demos} demos")
+
+    def scores(cells):
+        per = [cells[s].episode_scores() for s in common]
+        return {e: statistics.mean(p[e] for p in per) for e in per[0]}
+
+    sa, sb = scores(ca), scores(cb)
+    episodes = sorted(sa)
+    mean, lo, hi = paired_difference([sa[e] for e in episodes], [sb[e] for e in episodes])
+    se_episodes = (hi - lo) / (2 * 1.96)
+    s = len(common)
+    extra = 2 * (comp["var_seed"] + comp["var_ckpt"] / checkpoints) / s
+    half = t95(comp["df_seed"]) * math.sqrt(se_episodes**2 + extra)
+    return mean, (lo, hi), (mean - half, mean + half), common
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--results", nargs="+", type=Path, required=True, help="grid results folders")
+    ap.add_argument(
+        "--pairs",
+        nargs="*",
+        default=["caat_numerical_dtm:concat_dtm", "caat_numerical_dtm:gate_dtm", "gate_dtm:concat_dtm"],
+        help="method pairs a:b (a minus b) to print for every task / budget that has both",
+    )
+    args = ap.parse_args(argv)
+    groups = collect(args.results)
+    comp = components(groups)
+    pct = lambda v: 100 * math.sqrt(v)  # noqa: E731  (SD in points)
+    print(
+        f"Cells: {sum(len(s) for s in groups.values())} in {len(groups)} (task, demos, method) groups from "
+        f"{', '.join(str(r) for r in args.results)}\n"
+    )
+    print("| component | SD (points) | pooled from |")
+    print("|---|---:|---|")
+    print(
+        f"| checkpoint (within a run, beyond episode noise) | {pct(comp['var_ckpt']):.1f} | {comp['df_ckpt']} cells |"
+    )
+    print(
+        f"| training seed (a run's checkpoint mean, beyond checkpoints and episodes) | {pct(comp['var_seed']):.1f} "
+        f"| {comp['df_seed']} methods with 2 seeds |"
+    )
+    print(f"| (raw seed variance before truncation at 0: {1e4 * comp['raw_var_seed']:+.1f} points^2) | | |")
+    for task in sorted({k[0] for k in groups}):
+        per_task = components(groups, task)
+        print(f"| checkpoint, {task} only | {pct(per_task['var_ckpt']):.1f} | {per_task['df_ckpt']} cells |")
+    for s in (2, 4, 8):
+        sd = 100 * math.sqrt(2 * (comp["var_seed"] + comp["var_ckpt"] / 2) / s)
+        print(
+            f"| seeds and checkpoints in a paired difference, {s} seeds x 2 checkpoints per method | {sd:.1f} | |"
+        )
+    print(
+        "\n| task | demos | difference | points | report's 95% (episodes) | with seeds and checkpoints | seeds |"
+    )
+    print("|---|---:|---|---:|---|---|---|")
+    for pair in args.pairs:
+        a, b = pair.split(":")
+        for unknown in {a, b} - set(METHODS):
+            sys.exit(f"--pairs: unknown method {unknown!r}; methods are {sorted(METHODS)}")
+        where = sorted({(t, d) for (t, d, m) in groups if m == a and (t, d, b) in groups})
+        rows = []
+        for task, demos in where:
+            mean, (lo, hi), (slo, shi), seeds = seed_aware_difference(groups, task, demos, a, b, comp)
+            rows.append((mean, (hi - lo) / (2 * 1.96), len(seeds)))
+            print(
+                f"| {task} | {demos} | {METHODS[a][0]} minus {METHODS[b][0]} | {100 * mean:+.1f} | "
+                f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | [{100 * slo:+.1f}, {100 * shi:+.1f}] | "
+                f"{', '.join(map(str, seeds))} |"
+            )
+        if len(rows) > 1:
+            # The mean of the tasks' differences (equal episodes per task): variances add with weight 1/T^2.
+            t = len(rows)
+            mean = sum(r[0] for r in rows) / t
+            se_episodes = math.sqrt(sum(r[1] ** 2 for r in rows)) / t
+            extra = sum(2 * (comp["var_seed"] + comp["var_ckpt"] / 2) / r[2] for r in rows) / t**2
+            half = t95(comp["df_seed"]) * math.sqrt(se_episodes**2 + extra)
+            print(
+                f"| mean of {t} tasks | | {METHODS[a][0]} minus {METHODS[b][0]} | {100 * mean:+.1f} | "
+                f"[{100 * (mean - 1.96 * se_episodes):+.1f}, {100 * (mean + 1.96 * se_episodes):+.1f}] | "
+                f"[{100 * (mean - half):+.1f}, {100 * (mean + half):+.1f}] | |"
+            )
+
+
+if __name__ == "__main__":
+    main()
