@@ -50,9 +50,17 @@ def t95(df: int) -> float:
     return _T95.get(df) or _T95[min(k for k in _T95 if k >= df)]
 
 
-def checkpoint_rates(cell: CellResult) -> list[dict[int, float]]:
-    """Env seed -> success (0/1) per ranked checkpoint."""
-    return [{e["seed"]: float(e["success"]) for e in eps} for eps in cell.ranked_episodes()]
+def checkpoint_rates(cell: CellResult, from_step: int | None = None) -> list[dict[int, float]]:
+    """Env seed -> success (0/1) per ranked checkpoint, in step order; with ``from_step``, per evaluated
+    checkpoint at or after that step instead (a learning-curve cell evaluates every checkpoint)."""
+    if from_step is None:
+        steps = cell.data["ranked_checkpoints"]
+    else:
+        steps = [s for s in cell.data["checkpoints"] if int(s) >= from_step]
+    return [
+        {e["seed"]: float(e["success"]) for e in cell.data["checkpoints"][s]["episodes"]}
+        for s in sorted(steps, key=int)
+    ]
 
 
 def _var_mean_of_differences(a: dict[int, float], b: dict[int, float]) -> tuple[float, float]:
@@ -75,17 +83,18 @@ def collect(results: list[Path]) -> dict[tuple[str, int, str], dict[int, CellRes
     return groups
 
 
-def components(groups, task: str | None = None) -> dict[str, float]:
+def components(groups, task: str | None = None, from_step: int | None = None) -> dict[str, float]:
     """Pooled checkpoint and seed variances (fractions squared) of ``groups``' cells (of ``task`` only if
-    given), with their degrees of freedom and the raw (untruncated) seed estimate."""
+    given), with their degrees of freedom and the raw (untruncated) seed estimate. The checkpoint term uses
+    each pair of consecutive ranked checkpoints (``from_step``: of evaluated checkpoints from that step)."""
     if task is not None:
         groups = {k: v for k, v in groups.items() if k[0] == task}
     ckpt_terms, seed_terms = [], []
     for seeds in groups.values():
         for cell in seeds.values():
-            rates = checkpoint_rates(cell)
-            if len(rates) == 2:
-                d, noise = _var_mean_of_differences(rates[0], rates[1])
+            rates = checkpoint_rates(cell, from_step)
+            for earlier, later in zip(rates, rates[1:], strict=False):
+                d, noise = _var_mean_of_differences(earlier, later)
                 ckpt_terms.append((d * d - noise) / 2)
     var_ckpt = max(0.0, statistics.mean(ckpt_terms)) if ckpt_terms else float("nan")
     for seeds in groups.values():
@@ -93,7 +102,9 @@ def components(groups, task: str | None = None) -> dict[str, float]:
             continue
         a, b = (seeds[s].episode_scores() for s in sorted(seeds))
         d, noise = _var_mean_of_differences(a, b)
-        seed_terms.append((d * d - noise - var_ckpt) / 2)
+        ranked = [len(seeds[s].data["ranked_checkpoints"]) for s in sorted(seeds)]
+        # Each seed's mean over its C ranked checkpoints carries var_ckpt / C of checkpoint noise.
+        seed_terms.append((d * d - noise - var_ckpt * sum(1 / c for c in ranked)) / 2)
     raw_seed = statistics.mean(seed_terms) if seed_terms else float("nan")
     return {
         "var_ckpt": var_ckpt,
@@ -104,12 +115,13 @@ def components(groups, task: str | None = None) -> dict[str, float]:
     }
 
 
-def seed_aware_difference(groups, task, demos, a, b, comp, checkpoints=2):
+def seed_aware_difference(groups, task, demos, a, b, comp):
     """(mean difference a - b, report interval, interval with the seed-and-checkpoint term, seeds)."""
     ca, cb = groups[(task, demos, a)], groups[(task, demos, b)]
     common = sorted(set(ca) & set(cb))
     if not common:
         raise ValueError(f"{a} and {b} share no training seed on {task} / {demos} demos")
+    checkpoints = min(len(c[s].data["ranked_checkpoints"]) for c in (ca, cb) for s in common)
 
     def scores(cells):
         per = [cells[s].episode_scores() for s in common]
@@ -129,6 +141,13 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", nargs="+", type=Path, required=True, help="grid results folders")
     ap.add_argument(
+        "--checkpoints_from",
+        type=int,
+        default=None,
+        help="estimate the checkpoint term from every evaluated checkpoint at or after this step (learning-curve "
+        "cells) instead of the ranked ones",
+    )
+    ap.add_argument(
         "--pairs",
         nargs="*",
         default=["caat_numerical_dtm:concat_dtm", "caat_numerical_dtm:gate_dtm", "gate_dtm:concat_dtm"],
@@ -136,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     args = ap.parse_args(argv)
     groups = collect(args.results)
-    comp = components(groups)
+    comp = components(groups, from_step=args.checkpoints_from)
     pct = lambda v: 100 * math.sqrt(v)  # noqa: E731  (SD in points)
     print(
         f"Cells: {sum(len(s) for s in groups.values())} in {len(groups)} (task, demos, method) groups from "
@@ -145,7 +164,7 @@ def main(argv: list[str] | None = None) -> None:
     print("| component | SD (points) | pooled from |")
     print("|---|---:|---|")
     print(
-        f"| checkpoint (within a run, beyond episode noise) | {pct(comp['var_ckpt']):.1f} | {comp['df_ckpt']} cells |"
+        f"| checkpoint (within a run, beyond episode noise) | {pct(comp['var_ckpt']):.1f} | {comp['df_ckpt']} checkpoint pairs |"
     )
     print(
         f"| training seed (a run's checkpoint mean, beyond checkpoints and episodes) | {pct(comp['var_seed']):.1f} "
@@ -153,8 +172,10 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(f"| (raw seed variance before truncation at 0: {1e4 * comp['raw_var_seed']:+.1f} points^2) | | |")
     for task in sorted({k[0] for k in groups}):
-        per_task = components(groups, task)
-        print(f"| checkpoint, {task} only | {pct(per_task['var_ckpt']):.1f} | {per_task['df_ckpt']} cells |")
+        per_task = components(groups, task, args.checkpoints_from)
+        print(
+            f"| checkpoint, {task} only | {pct(per_task['var_ckpt']):.1f} | {per_task['df_ckpt']} checkpoint pairs |"
+        )
     for s in (2, 4, 8):
         sd = 100 * math.sqrt(2 * (comp["var_seed"] + comp["var_ckpt"] / 2) / s)
         print(
