@@ -592,3 +592,13 @@ def test_variance_cli_reproduces_the_reports_intervals_and_widens_them(capsys):
     assert lo < -3.1 and hi > 1.4
     with pytest.raises(SystemExit, match="unknown method 'nope'"):
         main(["--results", str(results), "--pairs", "nope:concat_dtm"])
+
+
+def test_variance_checkpoint_term_from_a_step_uses_consecutive_evaluated_checkpoints():
+    from lerobot_caat.bench.variance import components
+
+    cells = {("T", 100, "concat_dtm"): {1000: _synthetic_cell("T", "concat_dtm", 1000, [40, 50, 50])}}
+    every = components(cells)  # pairs (300, 600) and (600, 900)
+    late = components(cells, from_step=600)  # the pair (600, 900) only: no change, no noise
+    assert every["df_ckpt"] == 2 and late["df_ckpt"] == 1 and late["var_ckpt"] == 0.0
+    assert every["var_ckpt"] > 0 and every["df_seed"] == 0
