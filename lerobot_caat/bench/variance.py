@@ -8,12 +8,12 @@ given it can. For a cell (one training seed) with ranked checkpoints k1, k2 eval
 
 - checkpoint: d = r(k2) - r(k1); E[d^2] = 2 var_ckpt + var_e(y_k2 - y_k1) / N (the second term: episode
   noise, estimated from the episodes themselves);
-- seed: D = mean_k r(seed b) - mean_k r(seed a) for the same method; E[D^2] = 2 var_seed + var_ckpt +
-  var_e(ybar_b - ybar_a) / N.
+- seed: D = mean_k r(seed b) - mean_k r(seed a) for the same method, each a mean over C ranked checkpoints;
+  E[D^2] = 2 var_seed + 2 var_ckpt / C + var_e(ybar_b - ybar_a) / N.
 
 Both are pooled (one degree of freedom per cell / per method) and truncated at 0. A paired difference
 between two methods with S seeds each then has, beside the report's episode variance, the seed-and-checkpoint
-variance 2 (var_seed + var_ckpt / C) / S. This script prints the components and, for the requested method
+variance 2 (var_seed + var_ckpt / C) / S. ``main`` prints the components and, for the requested method
 pairs, the reports' interval next to one that adds that term (t quantile with the pooled degrees of freedom).
 
     python -m lerobot_caat.bench.variance --results benchmarks/results/cpu_main benchmarks/results/cpu_lift_variants
@@ -36,7 +36,7 @@ from lerobot_caat.bench.grid import METHODS
 from lerobot_caat.bench.report import CellResult, load_cells
 from lerobot_caat.bench.stats import paired_difference
 
-# Two-sided 95% t quantiles by degrees of freedom (normal beyond 30).
+# Two-sided 95% t quantiles by degrees of freedom (normal beyond 30); scipy is not a dependency.
 _T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23}
 _T95 |= {11: 2.20, 12: 2.18, 13: 2.16, 14: 2.14, 15: 2.13, 16: 2.12, 17: 2.11, 18: 2.10, 19: 2.09, 20: 2.09}
 _T95 |= {25: 2.06, 30: 2.04}
@@ -47,7 +47,7 @@ def t95(df: int) -> float:
         raise ValueError(f"t95 needs at least one degree of freedom, got {df}.")
     if df > 30:
         return 1.96
-    return _T95.get(df) or _T95[min(k for k in _T95 if k >= df)]
+    return _T95[max(k for k in _T95 if k <= df)]  # between tabulated values: the larger quantile
 
 
 def checkpoint_rates(cell: CellResult, from_step: int | None = None) -> list[dict[int, float]]:
