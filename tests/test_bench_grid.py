@@ -265,7 +265,8 @@ def test_differences_pooled_over_tasks_are_the_mean_of_the_tasks_paired_differen
     section = report.split("Pooled over tasks")[1].split("##")[0]
     row = next(line for line in section.splitlines() if "| CAAT (numerical) + DTM | Concat + DTM |" in line)
     assert row.startswith("| 2 tasks | 100 |")
-    assert f"| 1000, 1001 | {100 * mean:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | 400 |" in row
+    # 4 methods x 2 seeds: too few for a pooled run variance, so the widened column reads n/a.
+    assert f"| 1000, 1001 | {100 * mean:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | n/a | 400 |" in row
     per_task = report.split("## Paired differences (same evaluation episodes")[1].split("Pooled over tasks")[
         0
     ]
@@ -602,3 +603,31 @@ def test_variance_checkpoint_term_from_a_step_uses_consecutive_evaluated_checkpo
     late = components(cells, from_step=600)  # the pair (600, 900) only: no change, no noise
     assert every["df_ckpt"] == 2 and late["df_ckpt"] == 1 and late["var_ckpt"] == 0.0
     assert every["var_ckpt"] > 0 and every["df_seed"] == 0
+
+
+def test_report_widens_paired_intervals_with_the_run_variance_of_its_own_cells(tmp_path, capsys):
+    """The committed cpu_main cells (12 methods with two seeds): each paired row's widened interval is the one
+    `lerobot_caat.bench.variance` computes from the same cells, and it contains the episode interval."""
+    import shutil
+    from pathlib import Path
+
+    from lerobot_caat.bench.report import write_report
+    from lerobot_caat.bench.variance import main
+
+    src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_main"
+    shutil.copytree(src / "cells", tmp_path / "cells")
+    report = write_report(tmp_path)
+    section = report.split("## Paired differences (same evaluation episodes")[1].split("Pooled over tasks")[0]
+    assert "checkpoint SD" in section and "from 24 checkpoint pairs and 12 methods with two seeds" in section
+    row = next(
+        line
+        for line in section.splitlines()
+        if line.startswith("| LiftBottle-v0 | 100 | CAAT (numerical) + DTM | Concat + DTM |")
+    )
+    cols = [c.strip() for c in row.split("|")]
+    main(["--results", str(src), "--pairs", "caat_numerical_dtm:concat_dtm"])
+    cli = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| LiftBottle-v0 | 100 |"))
+    cli_cols = [c.strip() for c in cli.split("|")]
+    assert cols[6:9] == cli_cols[4:7]  # difference, episode interval, widened interval
+    (lo, hi), (wlo, whi) = ([float(x) for x in c.strip("[]").split(",")] for c in cols[7:9])
+    assert wlo < lo < hi < whi

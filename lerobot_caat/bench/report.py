@@ -18,6 +18,7 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
+from lerobot_caat.bench import variance
 from lerobot_caat.bench.grid import METHODS
 from lerobot_caat.bench.stats import paired_difference, pearson, wilson_interval
 
@@ -31,6 +32,9 @@ MM_METRICS = {"insertion_offset_error", "release_gap"}
 # Metrics the tasks leave at -1 when what they measure never happened (the tube never reached the rim, the
 # bottle was never released): a median over them would mix the sentinel in, so they are left out and counted.
 EVENT_METRICS = {"insertion_offset_error", "release_gap", "press_depth"}
+# Fewest (task, method) groups with two seeds from which the report pools a seed variance for its widened
+# intervals (``lerobot_caat.bench.variance``); below it that column reads n/a.
+MIN_NOISE_GROUPS = 5
 
 
 @dataclass
@@ -417,8 +421,46 @@ def per_seed_differences(cells_a: list[CellResult], cells_b: list[CellResult], s
     return ", ".join(parts)
 
 
+@dataclass
+class RunNoise:
+    """Checkpoint and seed variance pooled over a report's cells, for the widened interval column."""
+
+    components: dict[str, float]
+    # Ranked checkpoints per run (the fewest over the cells).
+    checkpoints: int
+
+    @classmethod
+    def of(cls, cells: list[CellResult]) -> RunNoise | None:
+        comp = variance.components(variance.by_seed(cells))
+        if comp["df_seed"] < MIN_NOISE_GROUPS or comp["var_ckpt"] != comp["var_ckpt"]:
+            return None
+        return cls(comp, min(len(c.data["ranked_checkpoints"]) for c in cells))
+
+    def widened(self, mean: float, lo: float, hi: float, seeds_per_task: list[int]) -> str:
+        """The episode interval of a difference over ``len(seeds_per_task)`` tasks (their mean) with the run
+        variance of each task's ``seeds`` training seeds added."""
+        t = len(seeds_per_task)
+        extra = (
+            sum(variance.run_variance(self.components, s, self.checkpoints) for s in seeds_per_task) / t**2
+        )
+        wlo, whi = variance.widen(mean, lo, hi, extra, self.components)
+        return f"[{100 * wlo:+.1f}, {100 * whi:+.1f}]"
+
+    def describe(self) -> str:
+        c = self.components
+        return (
+            f"checkpoint SD {100 * c['var_ckpt'] ** 0.5:.1f} points, seed SD {100 * c['var_seed'] ** 0.5:.1f} "
+            f"points, from {c['df_ckpt']} checkpoint pairs and {c['df_seed']} methods with two seeds"
+        )
+
+
+def _widened(noise: RunNoise | None, mean: float, lo: float, hi: float, seeds_per_task: list[int]) -> str:
+    return "n/a" if noise is None else noise.widened(mean, lo, hi, seeds_per_task)
+
+
 def across_tasks_table(
     across_tasks: dict[tuple[int, str, str], list[tuple[str, list[int], list[float], list[float]]]],
+    noise: RunNoise | None = None,
 ) -> list[str]:
     """Paired differences pooled over tasks: every (task, episode) pair is one unit, so with the same number
     of episodes per task the mean is the mean of the tasks' differences. Only method pairs on at least two
@@ -440,9 +482,10 @@ def across_tasks_table(
         ]
         if odd:
             seeds_text += f" ({'; '.join(odd)})"
+        widened = _widened(noise, mean, lo, hi, [len(common) for _, common, _, _ in per_task])
         rows.append(
             f"| {len(per_task)} tasks | {demos} | {METHODS[a][0]} | {METHODS[b][0]} | {seeds_text} | {100 * mean:+.1f} | "
-            f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(xa)} |"
+            f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {widened} | {len(xa)} |"
         )
     if not rows:
         return []
@@ -452,8 +495,9 @@ def across_tasks_table(
         + ", ".join(sorted({t for v in across_tasks.values() if len(v) > 1 for t, *_ in v}))
         + "):",
         "",
-        "| tasks | demos | method | minus | training seeds | difference (points) | 95% interval | episodes |",
-        "|---|---:|---|---|---|---:|---|---:|",
+        "| tasks | demos | method | minus | training seeds | difference (points) | 95% interval | "
+        "with checkpoints and seeds | episodes |",
+        "|---|---:|---|---|---|---:|---|---|---:|",
         *rows,
     ]
 
@@ -484,6 +528,7 @@ def write_report(
     if not cells:
         return f"no finished cells under {results / 'cells'}"
     groups = _group(cells)
+    noise = RunNoise.of(cells)
     lines = [f"# Grid `{results.name}`", ""]
     commits = sorted({c.data["git_commit"] for c in cells})
     settings = sorted({c.data["signature"] for c in cells})
@@ -584,12 +629,14 @@ def write_report(
         "",
         "## Paired differences (same evaluation episodes, the training seeds both methods have)",
         "",
-        "Intervals are over evaluation episodes; checkpoint and seed noise comes on top (`python -m "
-        "lerobot_caat.bench.variance --results <this folder> ...` estimates it from the cells and widens them).",
+        "The 95% interval is over evaluation episodes. *With checkpoints and seeds* adds the run-to-run variance "
+        "that interval leaves out, pooled over this report's cells ("
+        + (noise.describe() if noise else f"n/a: fewer than {MIN_NOISE_GROUPS} methods with two seeds")
+        + "; `python -m lerobot_caat.bench.variance`).",
         "",
-        "| task | demos | method | minus | training seeds | difference (points) | 95% interval | episodes | "
-        "per training seed |",
-        "|---|---:|---|---|---|---:|---|---:|---|",
+        "| task | demos | method | minus | training seeds | difference (points) | 95% interval | "
+        "with checkpoints and seeds | episodes | per training seed |",
+        "|---|---:|---|---|---|---:|---|---|---:|---|",
     ]
     by_setting: dict[tuple[str, int], list[str]] = defaultdict(list)
     for task, demos, method in groups:
@@ -612,10 +659,10 @@ def write_report(
                 lines.append(
                     f"| {task} | {demos} | {METHODS[a][0]} | {METHODS[b][0]} | "
                     f"{', '.join(map(str, common))} | {100 * mean:+.1f} | "
-                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {len(xa)} | "
-                    f"{per_seed_differences(cells_a, cells_b, common)} |"
+                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {_widened(noise, mean, lo, hi, [len(common)])} | "
+                    f"{len(xa)} | {per_seed_differences(cells_a, cells_b, common)} |"
                 )
-    lines += across_tasks_table(across_tasks)
+    lines += across_tasks_table(across_tasks, noise)
 
     lines += learning_curve_table(cells)
 

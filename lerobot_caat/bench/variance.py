@@ -31,10 +31,13 @@ import statistics
 import sys
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lerobot_caat.bench.grid import METHODS
-from lerobot_caat.bench.report import CellResult, load_cells
 from lerobot_caat.bench.stats import paired_difference
+
+if TYPE_CHECKING:
+    from lerobot_caat.bench.report import CellResult
 
 # Two-sided 95% t quantiles by degrees of freedom (normal beyond 30); scipy is not a dependency.
 _T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23}
@@ -71,16 +74,25 @@ def _var_mean_of_differences(a: dict[int, float], b: dict[int, float]) -> tuple[
     return statistics.mean(diffs), statistics.variance(diffs) / len(diffs)
 
 
-def collect(results: list[Path]) -> dict[tuple[str, int, str], dict[int, CellResult]]:
+def by_seed(cells) -> dict[tuple[str, int, str], dict[int, CellResult]]:
     """(task, demos, method) -> training seed -> cell; a cell found twice (pooled copies) is kept once."""
     groups: dict[tuple[str, int, str], dict[int, CellResult]] = defaultdict(dict)
-    for folder in results:
-        cells = load_cells(folder)
-        if not cells:
-            raise FileNotFoundError(f"no finished cells under {folder / 'cells'}")
-        for cell in cells:
-            groups[cell.key].setdefault(cell.data["cell"]["seed"], cell)
+    for cell in cells:
+        groups[cell.key].setdefault(cell.data["cell"]["seed"], cell)
     return groups
+
+
+def collect(results: list[Path]) -> dict[tuple[str, int, str], dict[int, CellResult]]:
+    """:func:`by_seed` over the finished cells of several results folders."""
+    from lerobot_caat.bench.report import load_cells  # the report imports this module
+
+    cells = []
+    for folder in results:
+        found = load_cells(folder)
+        if not found:
+            raise FileNotFoundError(f"no finished cells under {folder / 'cells'}")
+        cells += found
+    return by_seed(cells)
 
 
 def components(groups, task: str | None = None, from_step: int | None = None) -> dict[str, float]:
@@ -130,11 +142,22 @@ def seed_aware_difference(groups, task, demos, a, b, comp):
     sa, sb = scores(ca), scores(cb)
     episodes = sorted(sa)
     mean, lo, hi = paired_difference([sa[e] for e in episodes], [sb[e] for e in episodes])
+    extra = run_variance(comp, len(common), checkpoints)
+    return mean, (lo, hi), widen(mean, lo, hi, extra, comp), common
+
+
+def run_variance(comp: dict[str, float], seeds: int, checkpoints: int) -> float:
+    """Seed-and-checkpoint variance of a paired difference between two methods with ``seeds`` training seeds
+    x ``checkpoints`` ranked checkpoints each (fractions squared)."""
+    return 2 * (comp["var_seed"] + comp["var_ckpt"] / checkpoints) / seeds
+
+
+def widen(mean: float, lo: float, hi: float, extra: float, comp: dict[str, float]) -> tuple[float, float]:
+    """A normal 95% episode interval [lo, hi] around ``mean`` with the variance ``extra`` added, at the t
+    quantile of the pooled seed term's degrees of freedom."""
     se_episodes = (hi - lo) / (2 * 1.96)
-    s = len(common)
-    extra = 2 * (comp["var_seed"] + comp["var_ckpt"] / checkpoints) / s
     half = t95(comp["df_seed"]) * math.sqrt(se_episodes**2 + extra)
-    return mean, (lo, hi), (mean - half, mean + half), common
+    return mean - half, mean + half
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -204,12 +227,11 @@ def main(argv: list[str] | None = None) -> None:
             t = len(rows)
             mean = sum(r[0] for r in rows) / t
             se_episodes = math.sqrt(sum(r[1] ** 2 for r in rows)) / t
-            extra = sum(2 * (comp["var_seed"] + comp["var_ckpt"] / 2) / r[2] for r in rows) / t**2
-            half = t95(comp["df_seed"]) * math.sqrt(se_episodes**2 + extra)
+            lo, hi = mean - 1.96 * se_episodes, mean + 1.96 * se_episodes
+            wlo, whi = widen(mean, lo, hi, sum(run_variance(comp, r[2], 2) for r in rows) / t**2, comp)
             print(
                 f"| mean of {t} tasks | | {METHODS[a][0]} minus {METHODS[b][0]} | {100 * mean:+.1f} | "
-                f"[{100 * (mean - 1.96 * se_episodes):+.1f}, {100 * (mean + 1.96 * se_episodes):+.1f}] | "
-                f"[{100 * (mean - half):+.1f}, {100 * (mean + half):+.1f}] | |"
+                f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | [{100 * wlo:+.1f}, {100 * whi:+.1f}] | |"
             )
 
 
