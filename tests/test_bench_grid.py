@@ -626,8 +626,25 @@ def test_report_widens_paired_intervals_with_the_run_variance_of_its_own_cells(t
     )
     cols = [c.strip() for c in row.split("|")]
     main(["--results", str(src), "--pairs", "caat_numerical_dtm:concat_dtm"])
-    cli = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| LiftBottle-v0 | 100 |"))
+    cli = next(
+        line for line in capsys.readouterr().out.splitlines() if line.startswith("| LiftBottle-v0 | 100 |")
+    )
     cli_cols = [c.strip() for c in cli.split("|")]
     assert cols[6:9] == cli_cols[4:7]  # difference, episode interval, widened interval
     (lo, hi), (wlo, whi) = ([float(x) for x in c.strip("[]").split(",")] for c in cols[7:9])
     assert wlo < lo < hi < whi
+
+
+def test_variance_skips_runs_evaluated_on_other_episodes():
+    """A seed evaluated on fewer episodes than its sibling is no paired seed difference: left out, and a report
+    over such cells still renders (n/a where too few pairs remain)."""
+    from lerobot_caat.bench.variance import components
+
+    cells = {
+        ("T", 100, "concat_dtm"): {
+            1000: _synthetic_cell("T", "concat_dtm", 1000, [40, 50]),
+            1001: _synthetic_cell("T", "concat_dtm", 1001, [30, 30], n=80),
+        }
+    }
+    comp = components(cells)
+    assert comp["df_seed"] == 0 and comp["df_ckpt"] == 2

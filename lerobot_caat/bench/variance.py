@@ -98,7 +98,8 @@ def collect(results: list[Path]) -> dict[tuple[str, int, str], dict[int, CellRes
 def components(groups, task: str | None = None, from_step: int | None = None) -> dict[str, float]:
     """Pooled checkpoint and seed variances (fractions squared) of ``groups``' cells (of ``task`` only if
     given), with their degrees of freedom and the raw (untruncated) seed estimate. The checkpoint term uses
-    each pair of consecutive ranked checkpoints (``from_step``: of evaluated checkpoints from that step)."""
+    each pair of consecutive ranked checkpoints (``from_step``: of evaluated checkpoints from that step); pairs
+    evaluated on different episodes are left out."""
     if task is not None:
         groups = {k: v for k, v in groups.items() if k[0] == task}
     ckpt_terms, seed_terms = [], []
@@ -106,6 +107,8 @@ def components(groups, task: str | None = None, from_step: int | None = None) ->
         for cell in seeds.values():
             rates = checkpoint_rates(cell, from_step)
             for earlier, later in zip(rates, rates[1:], strict=False):
+                if sorted(earlier) != sorted(later):
+                    continue  # evaluated on other episodes: not a paired checkpoint difference
                 d, noise = _var_mean_of_differences(earlier, later)
                 ckpt_terms.append((d * d - noise) / 2)
     var_ckpt = max(0.0, statistics.mean(ckpt_terms)) if ckpt_terms else float("nan")
@@ -113,6 +116,8 @@ def components(groups, task: str | None = None, from_step: int | None = None) ->
         if len(seeds) != 2:
             continue
         a, b = (seeds[s].episode_scores() for s in sorted(seeds))
+        if sorted(a) != sorted(b):
+            continue  # the two seeds were evaluated on other episodes
         d, noise = _var_mean_of_differences(a, b)
         ranked = [len(seeds[s].data["ranked_checkpoints"]) for s in sorted(seeds)]
         # Each seed's mean over its C ranked checkpoints carries var_ckpt / C of checkpoint noise.
