@@ -115,9 +115,8 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
         # One group per fusion (and task / budget), its bars side by side: with DTM solid, without hatched.
         fig, ax = plt.subplots(figsize=(1.5 * len(pairs) + 2.5, 3.8))
         width = 0.38
-        for i, (task, d, a, b) in enumerate(
-            sorted(pairs, key=lambda p: (p[0], p[1], list(METHODS).index(p[2])))
-        ):
+        pairs.sort(key=lambda p: (p[0], p[1], list(METHODS).index(p[2])))
+        for i, (task, d, a, b) in enumerate(pairs):
             for offset, m, hatch in ((-width / 2, a, None), (width / 2, b, "//")):
                 cs = groups[(task, d, m)]
                 v, lo, hi = _pool(cs)
@@ -141,10 +140,7 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
                     va="bottom",
                     fontsize=7,
                 )
-        labels = [
-            f"{METHODS[a][0].removesuffix(' + DTM')}\n{task}, {d} demos"
-            for task, d, a, _ in sorted(pairs, key=lambda p: (p[0], p[1], list(METHODS).index(p[2])))
-        ]
+        labels = [f"{METHODS[a][0].removesuffix(' + DTM')}\n{task}, {d} demos" for task, d, a, _ in pairs]
         ax.set_xticks(range(len(pairs)), labels, fontsize=8)
         ax.set_ylim(0, 100)
         ax.set_ylabel("success %")

@@ -139,14 +139,10 @@ def seed_aware_difference(groups, task, demos, a, b, comp):
     if not common:
         raise ValueError(f"{a} and {b} share no training seed on {task} / {demos} demos")
     checkpoints = min(len(c[s].data["ranked_checkpoints"]) for c in (ca, cb) for s in common)
+    from lerobot_caat.bench.report import _paired_scores  # the report imports this module
 
-    def scores(cells):
-        per = [cells[s].episode_scores() for s in common]
-        return {e: statistics.mean(p[e] for p in per) for e in per[0]}
-
-    sa, sb = scores(ca), scores(cb)
-    episodes = sorted(sa)
-    mean, lo, hi = paired_difference([sa[e] for e in episodes], [sb[e] for e in episodes])
+    _, xa, xb = _paired_scores(list(ca.values()), list(cb.values()))  # the report's own pairing
+    mean, lo, hi = paired_difference(xa, xb)
     extra = run_variance(comp, len(common), checkpoints)
     return mean, (lo, hi), widen(mean, lo, hi, extra, comp), common
 
