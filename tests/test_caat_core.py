@@ -29,8 +29,9 @@ from lerobot_caat.core.fusion import (
 )
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.core.reference import ReferenceFeatureCache
-from lerobot_caat.core.tactile_encoder import TactileEncoder
+from lerobot_caat.core.tactile_encoder import PatchTactileEncoder, TactileEncoder, patch_linear
 from lerobot_caat.core.tactile_images import all_finite, check_tactile_frame, prepare_tactile
+from lerobot_caat.core.tactile_tokenizer import CAATModule
 
 # ---------------------------------------------------------------------------------------------
 # Dynamic Tactile Masking
@@ -372,6 +373,33 @@ def test_patch_encoder_grid_and_average_pooling():
     assert out.shape == (5, 4, 16)
     with pytest.raises(ValueError, match="must divide"):
         TactileEncoder(_core_config(tactile_token_grid=(3, 3)), in_channels=3)
+
+
+@pytest.mark.parametrize(
+    ("channels", "patch", "size"), [(3, 8, (64, 64)), (1, 4, (18, 13)), (3, 1, (1, 7)), (6, (2, 3), (8, 9))]
+)
+def test_patch_linear_is_the_patch_convolution_in_value_and_gradient(channels, patch, size):
+    """The patch encoder's GEMM form equals ``nn.Conv2d(kernel = stride)`` (sizes that leave rows and columns
+    outside every patch included), forward and backward, and the encoder keeps the conv's parameter names."""
+    torch.manual_seed(0)
+    conv = nn.Conv2d(channels, 16, kernel_size=patch, stride=patch)
+    x = torch.randn(3, channels, *size, requires_grad=True)
+    reference = conv(x).flatten(2).transpose(1, 2)
+    grad = torch.randn_like(reference)
+    ref_grads = torch.autograd.grad(reference, (x, conv.weight, conv.bias), grad)
+    out = patch_linear(x, conv)
+    assert out.shape == reference.shape
+    torch.testing.assert_close(out, reference, rtol=1e-6, atol=1e-6)  # float32 sums, another order
+    for got, want in zip(torch.autograd.grad(out, (x, conv.weight, conv.bias), grad), ref_grads, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-5)
+    assert set(PatchTactileEncoder(3, 8, 4).state_dict()) >= {"patch_embed.weight", "patch_embed.bias"}
+
+
+def test_tactile_positions_are_grid_positions_plus_each_sensor_embedding():
+    caat = CAATModule(_core_config(tactile_sensor_keys=["a", "b", "c"]), dim_model=8)
+    n = caat.tokens_per_sensor
+    expected = caat.grid_pos.repeat(3, 1) + caat.sensor_embed.weight.repeat_interleave(n, dim=0)
+    assert torch.equal(caat.positions(), expected)
 
 
 def _tiny_vit_folder(tmp_path, with_config=True):

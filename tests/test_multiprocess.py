@@ -10,7 +10,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import signal
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -33,6 +35,25 @@ def _backbone_flags(backbone: str, tokenizer: Path) -> list[str]:
     return tiny_cli_args(tokenizer)
 
 
+def _run_process_group(cmd: list[str], env: dict[str, str], timeout: int) -> subprocess.CompletedProcess:
+    """``subprocess.run(cmd)`` in a session of its own: on timeout the whole group (torchrun and every rank it
+    started) is killed, so no rank outlives the test, and the test fails with the output so far."""
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
+    )
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        pytest.fail(f"{cmd[0]} did not finish in {timeout} s; its output:\n{(out + err)[-6000:]}")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
 @pytest.mark.parametrize("fusion", FUSIONS)
 @pytest.mark.parametrize("backbone", ["caat_act", "caat_diffusion", "caat_pi0"])
 def test_torchrun_two_processes_end_with_identical_parameters(
@@ -42,7 +63,7 @@ def test_torchrun_two_processes_end_with_identical_parameters(
         pytest.importorskip("transformers")
     repo_id, root = tactile_dataset
     out, dumps = tmp_path / "ddp", tmp_path / "ranks"
-    proc = subprocess.run(
+    proc = _run_process_group(
         [
             str(BIN / "torchrun"),
             "--standalone",
@@ -64,11 +85,8 @@ def test_torchrun_two_processes_end_with_identical_parameters(
             "--wandb.enable=false",
             *_backbone_flags(backbone, tokenizer),
         ],
-        capture_output=True,
-        text=True,
-        timeout=600,
         env={**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PARAM_DUMP_DIR": str(dumps)},
-        check=False,
+        timeout=600,
     )
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-6000:]
@@ -80,3 +98,25 @@ def test_torchrun_two_processes_end_with_identical_parameters(
     assert saved and set(saved) <= set(rank0)
     for name, tensor in saved.items():
         assert hashlib.sha256(tensor.contiguous().numpy().tobytes()).hexdigest() == rank0[name], name
+
+
+def _running(stat: Path) -> bool:
+    try:
+        return stat.read_text().rsplit(")", 1)[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_timed_out_run_leaves_no_process_of_its_group(tmp_path):
+    """The helper above kills the children too (torchrun's ranks), not only the process it started."""
+    pid_file = tmp_path / "child.pid"
+    with pytest.raises(pytest.fail.Exception, match="did not finish in 2 s"):
+        _run_process_group(
+            ["bash", "-c", f"sleep 60 & echo $! > {pid_file}; wait"], env=dict(os.environ), timeout=2
+        )
+    child = Path(f"/proc/{int(pid_file.read_text())}/stat")
+    # Gone, or a zombie waiting for init to reap it (state field "Z"): no longer running either way.
+    deadline = time.monotonic() + 5
+    while _running(child):
+        assert time.monotonic() < deadline, "the timed-out run's child process is still running"
+        time.sleep(0.05)

@@ -35,10 +35,28 @@ class PatchTactileEncoder(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        grid = self.patch_embed(x)  # (N, D, gh, gw)
-        tokens = grid.flatten(2).transpose(1, 2)
+        """(N, C, H, W) -> (N, D, gh, gw) token grid."""
+        tokens = patch_linear(x, self.patch_embed)  # (N, gh*gw, D)
         tokens = tokens + self.mlp(self.norm(tokens))
-        return tokens.transpose(1, 2).reshape_as(grid)
+        ph, pw = self.patch_embed.kernel_size
+        return tokens.transpose(1, 2).reshape(x.shape[0], self.out_dim, x.shape[-2] // ph, x.shape[-1] // pw)
+
+
+def patch_linear(x: Tensor, conv: nn.Conv2d) -> Tensor:
+    """``conv(x).flatten(2).transpose(1, 2)`` for a patch embedding (kernel = stride, no padding), as one
+    matrix product over the flattened patches: the same weights and the same sums, in one GEMM instead of a
+    convolution (at batch 1-2 on CPU a oneDNN convolution of these shapes costs about twice as much).
+
+    (N, C, H, W) -> (N, gh*gw, D), row-major over the patch grid; rows/columns that do not fill a patch
+    are dropped, as the convolution drops them.
+    """
+    ph, pw = conv.kernel_size
+    gh, gw = x.shape[-2] // ph, x.shape[-1] // pw
+    n, c = x.shape[:2]
+    patches = x[..., : gh * ph, : gw * pw].reshape(n, c, gh, ph, gw, pw)
+    # (N, gh, gw, C, ph, pw): each patch's values in the order of the kernel's (C, kh, kw) weights.
+    patches = patches.permute(0, 2, 4, 1, 3, 5).reshape(n, gh * gw, c * ph * pw)
+    return F.linear(patches, conv.weight.flatten(1), conv.bias)
 
 
 def create_timm_vit(

@@ -159,9 +159,8 @@ class CAATModule(nn.Module):
 
     def positions(self) -> Tensor:
         """(S*N, D): 2-D grid positions plus the learned sensor embedding."""
-        n = self.tokens_per_sensor
-        sensor = self.sensor_embed.weight.repeat_interleave(n, dim=0)
-        return self.grid_pos.repeat(self.num_sensors, 1) + sensor
+        # (S, 1, D) + (1, N, D): one broadcast add, sensor-major like the tokens.
+        return (self.sensor_embed.weight.unsqueeze(1) + self.grid_pos.unsqueeze(0)).flatten(0, 1)
 
     def sequence_tokens(
         self, tokens: TactileTokens, positions_added: bool = False
