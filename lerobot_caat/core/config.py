@@ -168,6 +168,12 @@ class CAATConfig:
     # optimizer's. An Adam step moves a scalar by about one learning rate, so at 1e-4 they stay near their
     # initial values for thousands of steps (measured: docs/results.md, "Full grid").
     optimizer_lr_fusion_scalars: float | None = None
+    # Exponential moving average of the weights: the decay per optimizer step (0.995 averages about the last
+    # 200 steps); None: off. Updated through LeRobot's `policy.update()` hook after every step, saved in the
+    # checkpoint beside the raw weights, used in eval mode (`lerobot-eval`, the validation loss); training
+    # steps use the raw weights. Checkpoints 300 steps apart differ by ~6 success points (docs/results.md).
+    # Costs one more copy of the trainable weights (two in eval mode).
+    ema_decay: float | None = None
 
     def validate_caat(self) -> None:
         """Check the CAAT fields on their own (called from the backbone config's ``__post_init__``)."""
@@ -181,6 +187,10 @@ class CAATConfig:
             raise ValueError(
                 f"`optimizer_lr_fusion_scalars` must be > 0 (or None: the optimizer's), got "
                 f"{self.optimizer_lr_fusion_scalars}."
+            )
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(
+                f"`ema_decay` must be in (0, 1) (or None: no weight average), got {self.ema_decay}."
             )
         if not self.proprio_readout_weight >= 0:
             raise ValueError(

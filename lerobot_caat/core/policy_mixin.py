@@ -2,7 +2,8 @@
 
 A CAAT policy is ``class CAATACTPolicy(CAATPolicyMixin, ACTPolicy)``. The mixin gathers the tactile
 inputs of a batch, resolves their references (see :mod:`.reference`), computes the contact loss and
-metrics, reports which weights a checkpoint lacked, and records attention for visualisation on demand.
+metrics, reports which weights a checkpoint lacked, records attention for visualisation on demand, and
+keeps the optional weight average (``ema_decay``, :mod:`.weight_average`).
 """
 
 from __future__ import annotations
@@ -24,11 +25,14 @@ from lerobot_caat.core.model_card import CARD_TAGS, caat_card_sections, find_eva
 from lerobot_caat.core.reference import EpisodeReference, EpisodeReferenceCache
 from lerobot_caat.core.tactile_images import batch_tactile_frame, check_tactile_frame, tactile_transform
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens
+from lerobot_caat.core.weight_average import WeightAverage
 
 logger = logging.getLogger(__name__)
 
 # Every CAAT module hangs under an attribute named `caat` (e.g. `model.caat.encoder`).
 CAAT_MODULE_NAME = "caat"
+# The policy attribute (and state-dict prefix) of the weight average.
+WEIGHT_AVERAGE_NAME = "weight_average"
 # Training samples at an episode's first frame compared with their reference before the check stops.
 _FIRST_FRAMES_TO_CHECK = 16
 
@@ -98,6 +102,9 @@ class CAATPolicyMixin:
         self.record_attention = False
         self.last_attention: dict | None = None
         self._first_frames_checked = 0
+        # Built last, from the finished model's parameters.
+        decay = getattr(self.config, "ema_decay", None)
+        self.weight_average = None if decay is None else WeightAverage(self, decay)
 
     def reset_tactile_reference(self) -> None:
         """Forget the episode's reference: the next observation becomes T_ref (first_frame mode)."""
@@ -113,7 +120,17 @@ class CAATPolicyMixin:
         """
         if all(module.training == mode for module in self.modules()):
             return self
-        return super().train(mode)
+        super().train(mode)
+        # With a weight average, eval mode runs on the averages and train mode on the raw weights.
+        if getattr(self, WEIGHT_AVERAGE_NAME, None) is not None:
+            (self.weight_average.restore if mode else self.weight_average.apply)(self)
+        return self
+
+    def update(self) -> None:
+        """LeRobot's post-optimizer-step hook (``lerobot-train`` calls it after every step when a policy has
+        it): one step of the weight average, if ``ema_decay`` is set."""
+        if self.weight_average is not None:
+            self.weight_average.update(self)
 
     # ------------------------------------------------------------------------------------------
     # Inputs
@@ -429,6 +446,16 @@ class CAATPolicyMixin:
         missing, unexpected = load_model_as_safetensor(
             model, model_file, strict=False, device=resolve_safetensors_device(map_location)
         )
+        average_prefix = f"{WEIGHT_AVERAGE_NAME}."
+        average_missing = [k for k in missing if k.startswith(average_prefix)]
+        if any(k.startswith(average_prefix) for k in unexpected):
+            logger.warning(
+                "Checkpoint %s carries a weight average, but this policy has `ema_decay`=None: its raw weights "
+                "are loaded, the average is dropped.",
+                model_file,
+            )
+            unexpected = [k for k in unexpected if not k.startswith(average_prefix)]
+        missing = [k for k in missing if not k.startswith(average_prefix)]
         is_caat = [k for k in missing if f".{CAAT_MODULE_NAME}." in f".{k}"]
         other = [k for k in missing if k not in is_caat]
         if other or unexpected:
@@ -442,6 +469,14 @@ class CAATPolicyMixin:
             if isinstance(module, CAATModule):
                 is_caat = module.load_deferred_parts(is_caat)
         model.newly_initialized_keys = sorted(is_caat)
+        if average_missing and getattr(model, WEIGHT_AVERAGE_NAME, None) is not None:
+            # Fine-tuning a checkpoint saved without an average: it starts at the loaded weights.
+            model.weight_average.reset_to(model)
+            logger.warning(
+                "Checkpoint %s has no weight average (`ema_decay` was off when it was saved): the average "
+                "starts at its weights.",
+                model_file,
+            )
         if is_caat:
             modules = sorted({k.split(".")[k.split(".").index(CAAT_MODULE_NAME) + 1] for k in is_caat})
             logger.warning(
