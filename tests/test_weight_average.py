@@ -171,3 +171,11 @@ def test_weights_loaded_in_eval_mode_are_kept_when_train_mode_returns():
     policy.train()
     now, given = _trainable(policy), _trainable(other)
     assert all(torch.equal(now[n], given[n]) for n in given)
+
+
+def test_module_apply_still_walks_the_policy():
+    """``nn.Module.apply(fn)`` (recursive initialisers) reaches the weight average as any submodule."""
+    policy = make_policy(fusion="caat", ema_decay=0.5)
+    seen = []
+    policy.apply(lambda m: seen.append(type(m).__name__))
+    assert "WeightAverage" in seen and seen[-1] == "CAATACTPolicy"

@@ -123,7 +123,7 @@ class CAATPolicyMixin:
         super().train(mode)
         # With a weight average, eval mode runs on the averages and train mode on the raw weights.
         if getattr(self, WEIGHT_AVERAGE_NAME, None) is not None:
-            (self.weight_average.restore if mode else self.weight_average.apply)(self)
+            (self.weight_average.swap_out if mode else self.weight_average.swap_in)(self)
         return self
 
     def update(self) -> None:

@@ -40,13 +40,14 @@ class WeightAverage(nn.Module):
             raise ValueError(f"`ema_decay` must be in (0, 1) (or None: no weight average), got {decay}.")
         self.decay = decay
         # Names only: holding the policy would make it its own submodule.
-        self.names = [n for n, p in policy.named_parameters() if p.requires_grad and p.is_floating_point()]
+        self.names = []
         for name, p in policy.named_parameters():
-            if name in self.names:
+            if p.requires_grad and p.is_floating_point():
+                self.names.append(name)
                 self.register_buffer(buffer_name(name), p.detach().clone())
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
         self._raw: list[Tensor] | None = None  # the raw weights while the averages are applied
-        self._applied_versions: list[int] = []  # each parameter's version counter right after `apply`
+        self._applied_versions: list[int] = []  # each parameter's version counter right after `swap_in`
 
     def shadows(self) -> list[Tensor]:
         return [getattr(self, buffer_name(n)) for n in self.names]
@@ -78,8 +79,9 @@ class WeightAverage(nn.Module):
         self.num_updates.zero_()
 
     @torch.no_grad()
-    def apply(self, policy: nn.Module) -> None:
-        """Put the averages into the parameters, keeping the raw weights for :meth:`restore`."""
+    def swap_in(self, policy: nn.Module) -> None:
+        """Put the averages into the parameters, keeping the raw weights for :meth:`swap_out` (not ``apply``:
+        that is ``nn.Module.apply``, which recursive initialisers call on every submodule)."""
         if self.applied:
             return
         weights = self._weights(policy)
@@ -88,8 +90,8 @@ class WeightAverage(nn.Module):
         self._applied_versions = [w._version for w in weights]
 
     @torch.no_grad()
-    def restore(self, policy: nn.Module) -> None:
-        """Put the raw weights back (after :meth:`apply`). A parameter written while the averages were applied
+    def swap_out(self, policy: nn.Module) -> None:
+        """Put the raw weights back (after :meth:`swap_in`). A parameter written while the averages were applied
         (``load_state_dict`` in eval mode) keeps what was written: those are the weights it was given."""
         if not self.applied:
             return
