@@ -648,3 +648,12 @@ def test_variance_skips_runs_evaluated_on_other_episodes():
     }
     comp = components(cells)
     assert comp["df_seed"] == 0 and comp["df_ckpt"] == 2
+
+
+def test_plotted_points_with_fewer_seeds_than_the_rest_say_how_many():
+    from lerobot_caat.bench.plots import seed_notes
+
+    assert seed_notes([2, 2, 2]) == [None, None, None]
+    assert seed_notes([2, 1, 2]) == [None, "1 seed", None]
+    assert seed_notes([4, 2, 1]) == [None, "2 seeds", "1 seed"]
+    assert seed_notes([]) == []

@@ -26,6 +26,13 @@ def _pool(cells) -> tuple[float, float, float]:
     return k / n, lo, hi
 
 
+def seed_notes(counts: list[int]) -> list[str | None]:
+    """Labels for plotted points pooled over ``counts`` training seeds each: a point with fewer seeds than the
+    panel's most (a budget still being filled) says how many; the others need no label."""
+    most = max(counts, default=0)
+    return [f"{c} seed{'s' if c != 1 else ''}" if c < most else None for c in counts]
+
+
 def _bars(ax, labels, values, los, his, colors=None):
     x = range(len(labels))
     err = [
@@ -86,10 +93,13 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
     if any(len(b) > 1 for b in budgets.values()):
         fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
         for ax, task in zip(axes[0], tasks, strict=True):
+            lines = {}
             for m in method_order({k[2] for k in groups if k[0] == task}):
                 pts = [(d, _pool(groups[(task, d, m)])) for d in budgets[task] if (task, d, m) in groups]
-                if len(pts) < 2:
-                    continue
+                if len(pts) >= 2:
+                    lines[m] = pts
+            notes = seed_notes([len(groups[(task, d, m)]) for m, pts in lines.items() for d, _ in pts])
+            for m, pts in lines.items():
                 xs = [d for d, _ in pts]
                 ys = [100 * s[0] for _, s in pts]
                 err = [
@@ -97,6 +107,18 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
                     [100 * max(0.0, s[2] - s[0]) for _, s in pts],
                 ]
                 ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=METHODS[m][0], color=color[m])
+                for x, y, note in zip(xs, ys, notes, strict=False):
+                    if note:
+                        ax.annotate(
+                            note,
+                            (x, y),
+                            xytext=(-4, 7),
+                            textcoords="offset points",
+                            ha="right",
+                            fontsize=7,
+                            color=color[m],
+                        )
+                notes = notes[len(pts) :]
             ax.set_xlabel("demonstrations")
             ax.set_ylabel("success %")
             ax.set_ylim(0, 100)
