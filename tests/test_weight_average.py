@@ -4,11 +4,12 @@ the hook once per optimizer step."""
 
 from __future__ import annotations
 
+import json
 import logging
 
 import pytest
 import torch
-from caat_test_utils import TINY_ACT_ARGS, lerobot_train
+from caat_test_utils import TINY_ACT_ARGS, lerobot_train, run_cli
 from safetensors.torch import load_file
 from test_caat_act import make_batch, make_policy
 
@@ -179,3 +180,26 @@ def test_module_apply_still_walks_the_policy():
     seen = []
     policy.apply(lambda m: seen.append(type(m).__name__))
     assert "WeightAverage" in seen and seen[-1] == "CAATACTPolicy"
+
+
+def test_a_resumed_lerobot_train_run_continues_the_average(tactile_dataset, tmp_path):
+    """``lerobot-train --resume=true`` from a checkpoint with an average: the average keeps counting and
+    continues exactly from the saved one (step 4's = two EMA steps from step 2's through the raw weights of
+    steps 3 and 4). That the raw weights, not the averages, train on after the load is the checkpoint round
+    trip above (LeRobot resumes through ``from_pretrained`` and ``policy.train()``)."""
+    out = tmp_path / "run"
+    lerobot_train("caat_act", tactile_dataset, out, *TINY_ACT_ARGS, "--policy.ema_decay=0.5", steps=2)
+    config = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    settings = json.loads(config.read_text())
+    config.write_text(json.dumps({**settings, "steps": 4, "save_freq": 1}))
+    run_cli("lerobot-train", f"--config_path={config}", "--resume=true")
+    saved = {
+        step: load_file(out / "checkpoints" / f"{step:06d}" / "pretrained_model" / "model.safetensors")
+        for step in (2, 3, 4)
+    }
+    assert int(saved[4]["weight_average.num_updates"]) == 4
+    name = "model.caat.proj.weight"
+    shadow = f"weight_average.{buffer_name(name)}"
+    expected = torch.lerp(torch.lerp(saved[2][shadow], saved[3][name], 0.5), saved[4][name], 0.5)
+    assert torch.equal(saved[4][shadow], expected)
+    assert not torch.equal(saved[4][name], saved[4][shadow])
