@@ -98,7 +98,8 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
                 pts = [(d, _pool(groups[(task, d, m)])) for d in budgets[task] if (task, d, m) in groups]
                 if len(pts) >= 2:
                     lines[m] = pts
-            notes = seed_notes([len(groups[(task, d, m)]) for m, pts in lines.items() for d, _ in pts])
+            points = [(m, d) for m, pts in lines.items() for d, _ in pts]
+            notes = dict(zip(points, seed_notes([len(groups[(task, d, m)]) for m, d in points]), strict=True))
             for m, pts in lines.items():
                 xs = [d for d, _ in pts]
                 ys = [100 * s[0] for _, s in pts]
@@ -107,10 +108,10 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
                     [100 * max(0.0, s[2] - s[0]) for _, s in pts],
                 ]
                 ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=METHODS[m][0], color=color[m])
-                for x, y, note in zip(xs, ys, notes, strict=False):
-                    if note:
+                for x, y in zip(xs, ys, strict=True):
+                    if notes[(m, x)]:
                         ax.annotate(
-                            note,
+                            notes[(m, x)],
                             (x, y),
                             xytext=(-4, 7),
                             textcoords="offset points",
@@ -118,7 +119,6 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
                             fontsize=7,
                             color=color[m],
                         )
-                notes = notes[len(pts) :]
             ax.set_xlabel("demonstrations")
             ax.set_ylabel("success %")
             ax.set_ylim(0, 100)
