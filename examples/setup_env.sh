@@ -58,13 +58,27 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 PY="$VENV/bin/python"
 
+# torch's CUDA wheels are ~3 GB; one dropped connection must not fail a whole install.
+# pip resumes a broken download (PIP_RESUME_RETRIES, pip >= 25.1; older pips ignore the
+# variable), and a failed install is retried: wheels already downloaded come from pip's cache.
+pip_with_retries() {
+    local attempt
+    for attempt in 1 2 3; do
+        PIP_RESUME_RETRIES="${PIP_RESUME_RETRIES:-20}" "$PY" -m pip install "$@" && return 0
+        [ "$attempt" -lt 3 ] && echo "[setup] pip install failed (attempt $attempt of 3); retrying in ${CAAT_PIP_RETRY_DELAY:-30} s" >&2 \
+            && sleep "${CAAT_PIP_RETRY_DELAY:-30}"
+    done
+    echo "[setup] ERROR: pip install $* failed 3 times (see pip's message above)." >&2
+    return 1
+}
+
 # Re-install only when pyproject.toml or the extras changed.
 STAMP="$VENV/.caat-installed"
 WANT="$(cat "$ROOT/pyproject.toml" | sha256sum | cut -d' ' -f1) $EXTRAS"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
     echo "[setup] pip install -e .[$EXTRAS] (first time: torch + lerobot, a few minutes)"
-    "$PY" -m pip install -q --upgrade pip >/dev/null
-    "$PY" -m pip install -q -e "$ROOT[$EXTRAS]" 2> >(grep -v "WARNING: Location" >&2)
+    pip_with_retries -q --upgrade pip >/dev/null
+    pip_with_retries -q -e "$ROOT[$EXTRAS]" 2> >(grep -v "WARNING: Location" >&2)
     echo "$WANT" > "$STAMP"
 fi
 
