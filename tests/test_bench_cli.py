@@ -9,12 +9,12 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import json  # noqa: E402
-import shutil  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from caat_test_utils import TINY_ACT, TINY_CAAT, run_cli  # noqa: E402
+from safetensors.torch import load_file  # noqa: E402
 
 from lerobot_caat.bench.evaluate import EpisodeInfoRecorder, TactileAblation  # noqa: E402
 from lerobot_caat.envs.configuration_caat_tactile import TACTILE_SENSORS  # noqa: E402
@@ -122,6 +122,17 @@ def _grid(tmp_path: Path) -> Path:
     return path
 
 
+def test_a_cell_is_refused_before_it_starts_when_the_disk_is_too_full(tmp_path):
+    from lerobot_caat.bench.run import main as bench
+
+    grid = _grid(tmp_path)
+    with pytest.raises(
+        RuntimeError, match=r"GB free under the grid's work_dir .*work \(--min_free_gb=1e\+12\)"
+    ):
+        bench([f"--config={grid}", "--min_free_gb=1e12"])
+    assert not (tmp_path / "work" / "data").exists() and not (tmp_path / "work" / "train").exists()
+
+
 def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     """The console script fills the grid; the later runs call its `main` in this process (same code, no second
     interpreter start-up), except `lerobot-train`, which the harness always runs as a subprocess."""
@@ -173,15 +184,17 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     bench([f"--config={grid}"])
     assert [f.stat().st_mtime_ns for f in files] == mtimes
 
-    # An interrupted training run continues from its last checkpoint (lerobot-train --resume=true).
+    # An interrupted training run continues from its last checkpoint (lerobot-train --resume=true), also when
+    # the final checkpoint was cut short mid-write (a full disk): `last` still points at the step before.
     train = tmp_path / "work" / "train" / "tiny" / files[1].stem / "checkpoints"
-    shutil.rmtree(train / "000004")
+    weights = train / "000004" / "pretrained_model" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])
     (train / "last").unlink()
     (train / "last").symlink_to("000002")
     files[1].unlink()
     bench([f"--config={grid}", "--only", "caat_numerical"])
     resumed = json.loads(files[1].read_text())
-    assert (train / "000004" / "pretrained_model" / "model.safetensors").exists()
+    assert load_file(weights) and (train / "last").resolve() == (train / "000004").resolve()
     log = (tmp_path / "work" / "train" / "tiny" / f"{files[1].stem}.log").read_text()
     assert "--resume=true" in log
     assert resumed["ranked_checkpoints"] == ["4"] and resumed["train_resumed"] is True

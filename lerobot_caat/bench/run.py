@@ -108,9 +108,26 @@ def _run(cmd: list[str], log: Path) -> None:
         raise RuntimeError(f"command failed (exit {proc.returncode}), see {log}: {' '.join(cmd)}")
 
 
+def check_free_space(folder: Path, min_free_gb: float) -> None:
+    """Refuse to start a cell that would die mid-run on a full disk (a checkpoint write fails, the run is lost).
+
+    A cell keeps every saved checkpoint (learning curves and checkpoint averages evaluate them): with the
+    bench CPU preset about 0.15 GB each (weights and optimizer state), more with ``ema_decay``, five a cell.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    free_gb = shutil.disk_usage(folder).free / 1e9
+    if free_gb < min_free_gb:
+        raise RuntimeError(
+            f"only {free_gb:.1f} GB free under the grid's work_dir {folder} (--min_free_gb={min_free_gb:g}): "
+            "free some space (finished cells' checkpoints/*/training_state are only needed to resume) "
+            "or lower --min_free_gb"
+        )
+
+
 class GridRunner:
-    def __init__(self, grid: GridConfig):
+    def __init__(self, grid: GridConfig, min_free_gb: float = 0.0):
         self.grid = grid
+        self.min_free_gb = min_free_gb
         self.results = Path(grid.results_dir) / grid.name
         self.work = Path(grid.work_dir)
         self.figures = Path(grid.figures_dir) / grid.name
@@ -283,10 +300,12 @@ class GridRunner:
         """Train (or finish training) the cell; wall seconds of this call and whether it resumed a run."""
         start = time.perf_counter()
         out = self.train_dir(cell)
-        final = out / "checkpoints" / f"{self.grid.steps_for(cell.task):06d}" / "pretrained_model"
-        if final.exists():
-            return 0.0, True
+        final = out / "checkpoints" / f"{self.grid.steps_for(cell.task):06d}"
         last = out / "checkpoints" / "last"
+        # Finished only if `last` points at the final step: lerobot-train moves `last` after a checkpoint is
+        # completely written, so a final checkpoint cut short (a full disk, a kill) is trained again.
+        if final.exists() and last.exists() and last.resolve() == final.resolve():
+            return 0.0, True
         if last.exists():  # interrupted: continue from the last checkpoint
             config = last / "pretrained_model" / "train_config.json"
             _run([_bin("lerobot-train"), f"--config_path={config}", "--resume=true"], log)
@@ -375,6 +394,7 @@ class GridRunner:
         path = self.cell_path(cell)
         if path.exists():
             return path
+        check_free_space(self.work, self.min_free_gb)
         log = self.train_dir(cell).with_suffix(".log")
         started = datetime.now(UTC).isoformat(timespec="seconds")
         timings = {"collect_s": self.collect(cell.task, log)}
@@ -426,9 +446,9 @@ def _train_metrics(log: Path) -> list[str]:
     return [ln[ln.find("step:") :] for ln in lines[-3:]]
 
 
-def _run_cell_job(grid_path: str, cell: Cell) -> str:
+def _run_cell_job(grid_path: str, cell: Cell, min_free_gb: float) -> str:
     """A picklable job for submitit: rebuild the grid from its file and run one cell."""
-    return str(GridRunner(GridConfig.from_json(grid_path)).run_cell(cell, progress=False))
+    return str(GridRunner(GridConfig.from_json(grid_path), min_free_gb).run_cell(cell, progress=False))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -447,6 +467,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--slurm_timeout_min", type=int, default=120)
     ap.add_argument("--only", nargs="*", default=None, help="run only cells whose id contains one of these")
     ap.add_argument("--max_cells", type=int, default=None, help="stop after running this many cells")
+    ap.add_argument(
+        "--min_free_gb",
+        type=float,
+        default=5.0,
+        help="refuse to train a cell with less free disk than this under the grid's work_dir",
+    )
     ap.add_argument("--dry_run", action="store_true", help="list the cells and which are done")
     ap.add_argument("--report", action="store_true", help="only regenerate tables and plots")
     ap.add_argument(
@@ -457,7 +483,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
 
     grid = GridConfig.from_json(args.config)
-    runner = GridRunner(grid)
+    runner = GridRunner(grid, args.min_free_gb)
     if args.report:
         print(runner.report())
         return
@@ -502,7 +528,10 @@ def main(argv: list[str] | None = None) -> None:
                 gpus_per_node=1,
                 name=f"caat-{grid.name}",
             )
-        jobs = [executor.submit(_run_cell_job, str(Path(args.config).resolve()), c) for c in todo]
+        jobs = [
+            executor.submit(_run_cell_job, str(Path(args.config).resolve()), c, args.min_free_gb)
+            for c in todo
+        ]
         for job in tqdm(jobs, desc=f"grid {grid.name}", unit="cell"):
             job.result()
     print(runner.report())
