@@ -577,6 +577,21 @@ def test_variance_components_subtract_the_episode_noise_they_can_see():
     assert wider[0] < report[0] < mean < report[1] < wider[1]
 
 
+def test_variance_groups_keep_pooled_copies_once_and_other_settings_apart():
+    from lerobot_caat.bench.variance import by_seed
+
+    def cell(grid, signature, seed=1000):
+        c = _synthetic_cell("T", "gate_dtm", seed, [40, 50])
+        c.data.update(grid=grid, signature=signature)
+        return c
+
+    main, copy, own_rate = cell("main", "s1"), cell("variants", "s1"), cell("scalar_lr", "s2")
+    groups = by_seed([main, copy, own_rate, cell("scalar_lr", "s2", seed=1001)])
+    assert set(groups) == {("T", 100, "gate_dtm"), ("T", 100, "gate_dtm@scalar_lr")}
+    assert groups["T", 100, "gate_dtm"] == {1000: main}
+    assert sorted(groups["T", 100, "gate_dtm@scalar_lr"]) == [1000, 1001]
+
+
 def test_variance_cli_reproduces_the_reports_intervals_and_widens_them(capsys):
     """On the committed cpu_main cells the episode-only interval of the three-task mean is the report's pooled
     row (-0.9 [-3.1, +1.4], docs/results.md), and the seed-and-checkpoint interval contains it."""

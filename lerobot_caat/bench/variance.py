@@ -75,10 +75,21 @@ def _var_mean_of_differences(a: dict[int, float], b: dict[int, float]) -> tuple[
 
 
 def by_seed(cells) -> dict[tuple[str, int, str], dict[int, CellResult]]:
-    """(task, demos, method) -> training seed -> cell; a cell found twice (pooled copies) is kept once."""
+    """(task, demos, method) -> training seed -> cell.
+
+    A cell found twice (pooled copies: the same settings) is kept once. Cells of a method trained with other
+    settings than the first ones seen (another grid's overrides, e.g. a learning rate of its own) are other
+    runs, not copies: they form a group of their own, keyed ``"<method>@<grid>"``, so that they count in the
+    variance components and ``--pairs`` still compares the first settings found.
+    """
     groups: dict[tuple[str, int, str], dict[int, CellResult]] = defaultdict(dict)
+    settings: dict[tuple[str, int, str], object] = {}
     for cell in cells:
-        groups[cell.key].setdefault(cell.data["cell"]["seed"], cell)
+        key = cell.key
+        signature = cell.data.get("signature")
+        if settings.setdefault(key, signature) != signature:
+            key = (key[0], key[1], f"{key[2]}@{cell.data['grid']}")
+        groups[key].setdefault(cell.data["cell"]["seed"], cell)
     return groups
 
 
