@@ -577,6 +577,38 @@ def test_variance_components_subtract_the_episode_noise_they_can_see():
     assert wider[0] < report[0] < mean < report[1] < wider[1]
 
 
+def test_variance_seed_term_of_more_than_two_seeds_is_their_sample_variance_less_the_noise():
+    """Three seeds of a method give the mean over their three pairs, with 2 degrees of freedom (for noiseless
+    means that mean is exactly the sample variance of the seed means); pooled with a 2-seed method by degrees
+    of freedom; a seed evaluated on other episodes is left out of its method's sample."""
+    import statistics
+
+    from lerobot_caat.bench.variance import components
+
+    n = 100
+
+    def noise(m):  # variance of the mean of m ones and n - m zeros (nested successes)
+        return statistics.variance([1.0] * m + [0.0] * (n - m)) / n
+
+    three = {
+        s: _synthetic_cell("T", "concat_dtm", s, [k, k]) for s, k in ((1000, 40), (1001, 50), (1002, 70))
+    }
+    three[1003] = _synthetic_cell("T", "concat_dtm", 1003, [10, 10], n=80)  # other episodes: left out
+    cells = {
+        ("T", 100, "concat_dtm"): three,
+        ("T", 100, "camera_only"): {
+            s: _synthetic_cell("T", "camera_only", s, [30, 30]) for s in (1000, 1001)
+        },
+    }
+    pairs = [(0.1, 10), (0.3, 30), (0.2, 20)]
+    term3 = statistics.mean([(d * d - noise(m)) / 2 for d, m in pairs])
+    assert abs(statistics.mean([d * d / 2 for d, _ in pairs]) - statistics.variance([0.4, 0.5, 0.7])) < 1e-12
+    comp = components(cells)
+    assert comp["var_ckpt"] == 0.0
+    assert comp["df_seed"] == 3 and comp["seed_groups"] == 2
+    assert abs(comp["raw_var_seed"] - (2 * term3 + 1 * 0.0) / 3) < 1e-12
+
+
 def test_variance_groups_keep_pooled_copies_once_and_other_settings_apart():
     from lerobot_caat.bench.variance import by_seed
 

@@ -432,7 +432,7 @@ class RunNoise:
     @classmethod
     def of(cls, cells: list[CellResult]) -> RunNoise | None:
         comp = variance.components(variance.by_seed(cells))
-        if comp["df_seed"] < MIN_NOISE_GROUPS or comp["var_ckpt"] != comp["var_ckpt"]:
+        if comp["seed_groups"] < MIN_NOISE_GROUPS or comp["var_ckpt"] != comp["var_ckpt"]:
             return None
         return cls(comp, min(len(c.data["ranked_checkpoints"]) for c in cells))
 
@@ -450,7 +450,8 @@ class RunNoise:
         c = self.components
         return (
             f"checkpoint SD {100 * c['var_ckpt'] ** 0.5:.1f} points, seed SD {100 * c['var_seed'] ** 0.5:.1f} "
-            f"points, from {c['df_ckpt']} checkpoint pairs and {c['df_seed']} methods with two seeds"
+            f"points, from {c['df_ckpt']} checkpoint pairs and {c['seed_groups']} methods with two seeds"
+            + ("" if c["df_seed"] == c["seed_groups"] else f" or more ({c['df_seed']} degrees of freedom)")
         )
 
 

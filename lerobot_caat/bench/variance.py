@@ -9,9 +9,11 @@ given it can. For a cell (one training seed) with ranked checkpoints k1, k2 eval
 - checkpoint: d = r(k2) - r(k1); E[d^2] = 2 var_ckpt + var_e(y_k2 - y_k1) / N (the second term: episode
   noise, estimated from the episodes themselves);
 - seed: D = mean_k r(seed b) - mean_k r(seed a) for the same method, each a mean over C ranked checkpoints;
-  E[D^2] = 2 var_seed + 2 var_ckpt / C + var_e(ybar_b - ybar_a) / N.
+  E[D^2] = 2 var_seed + 2 var_ckpt / C + var_e(ybar_b - ybar_a) / N. A method with k > 2 seeds contributes
+  the mean of this over its k (k - 1) / 2 seed pairs (the sample variance of its seed means, less the noise
+  terms) with k - 1 degrees of freedom.
 
-Both are pooled (one degree of freedom per cell / per method) and truncated at 0. A paired difference
+Both are pooled (one degree of freedom per checkpoint pair / per extra seed) and truncated at 0. A paired difference
 between two methods with S seeds each then has, beside the report's episode variance, the seed-and-checkpoint
 variance 2 (var_seed + var_ckpt / C) / S. ``main`` prints the components and, for the requested method
 pairs, the reports' interval next to one that adds that term (t quantile with the pooled degrees of freedom).
@@ -123,23 +125,40 @@ def components(groups, task: str | None = None, from_step: int | None = None) ->
                 d, noise = _var_mean_of_differences(earlier, later)
                 ckpt_terms.append((d * d - noise) / 2)
     var_ckpt = max(0.0, statistics.mean(ckpt_terms)) if ckpt_terms else float("nan")
+    groups_with_seeds = 0
     for seeds in groups.values():
-        if len(seeds) != 2:
-            continue
-        a, b = (seeds[s].episode_scores() for s in sorted(seeds))
-        if sorted(a) != sorted(b):
-            continue  # the two seeds were evaluated on other episodes
-        d, noise = _var_mean_of_differences(a, b)
-        ranked = [len(seeds[s].data["ranked_checkpoints"]) for s in sorted(seeds)]
-        # Each seed's mean over its C ranked checkpoints carries var_ckpt / C of checkpoint noise.
-        seed_terms.append((d * d - noise - var_ckpt * sum(1 / c for c in ranked)) / 2)
-    raw_seed = statistics.mean(seed_terms) if seed_terms else float("nan")
+        # Seeds evaluated on other episodes than their siblings make no paired seed difference: each set of
+        # seeds sharing one episode list is a sample of its own.
+        by_episodes: dict[tuple[int, ...], list[int]] = defaultdict(list)
+        for s in sorted(seeds):
+            by_episodes[tuple(sorted(seeds[s].episode_scores()))].append(s)
+        counted = False
+        for sample in by_episodes.values():
+            if len(sample) < 2:
+                continue
+            terms = []
+            for i, sa in enumerate(sample):
+                for sb in sample[i + 1 :]:
+                    d, noise = _var_mean_of_differences(
+                        seeds[sa].episode_scores(), seeds[sb].episode_scores()
+                    )
+                    ranked = [len(seeds[s].data["ranked_checkpoints"]) for s in (sa, sb)]
+                    # Each seed's mean over its C ranked checkpoints carries var_ckpt / C of checkpoint noise.
+                    terms.append((d * d - noise - var_ckpt * sum(1 / c for c in ranked)) / 2)
+            # k seeds: the mean over their k (k - 1) / 2 pairs is the sample variance of the seed means (less
+            # the noise terms), with k - 1 degrees of freedom; for two seeds it is the single pair.
+            seed_terms.append((statistics.mean(terms), len(sample) - 1))
+            counted = True
+        groups_with_seeds += counted
+    df_seed = sum(df for _, df in seed_terms)
+    raw_seed = sum(t * df for t, df in seed_terms) / df_seed if seed_terms else float("nan")
     return {
         "var_ckpt": var_ckpt,
         "var_seed": max(0.0, raw_seed) if seed_terms else float("nan"),
         "raw_var_seed": raw_seed,
         "df_ckpt": len(ckpt_terms),
-        "df_seed": len(seed_terms),
+        "df_seed": df_seed,
+        "seed_groups": groups_with_seeds,
     }
 
 
@@ -203,7 +222,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(
         f"| training seed (a run's checkpoint mean, beyond checkpoints and episodes) | {pct(comp['var_seed']):.1f} "
-        f"| {comp['df_seed']} methods with 2 seeds |"
+        f"| {comp['seed_groups']} methods with 2 or more seeds ({comp['df_seed']} degrees of freedom) |"
     )
     print(f"| (raw seed variance before truncation at 0: {1e4 * comp['raw_var_seed']:+.1f} points^2) | | |")
     for task in sorted({k[0] for k in groups}):
