@@ -151,6 +151,7 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
         assert cell["ranked_checkpoints"] == ["4"] and list(cell["checkpoints"]) == ["4"]
         assert set(cell["timings"]) == {"collect_s", "train_s", "eval_s"}
         assert cell["machine"]["cpu_count"] and cell["git_commit"]
+        assert cell["machine"]["cpu_model"] and cell["machine"]["mujoco"]
         assert "--dataset.episodes=[0,1]" in cell["train_command"]
         for ck in cell["checkpoints"].values():
             seeds = [e["seed"] for e in ck["episodes"]]

@@ -704,3 +704,24 @@ def test_plotted_points_with_fewer_seeds_than_the_rest_say_how_many():
     assert seed_notes([2, 1, 2]) == [None, "1 seed", None]
     assert seed_notes([4, 2, 1]) == [None, "2 seeds", "1 seed"]
     assert seed_notes([]) == []
+
+
+def test_report_names_each_machine_and_warns_when_cells_come_from_several(tmp_path):
+    """Old cells (no CPU model recorded) show the platform's processor field; a cell from another CPU is named
+    by its model and the report says to compare within a machine."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from lerobot_caat.bench.report import write_report
+
+    src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_lift_ema" / "cells"
+    shutil.copytree(src, tmp_path / "cells")
+    one = write_report(tmp_path)
+    assert "machine x86_64 x2." in one and "more than one machine" not in one
+    path = sorted((tmp_path / "cells").glob("*.json"))[0]
+    cell = json.loads(path.read_text())
+    cell["machine"]["cpu_model"] = "AMD EPYC"
+    path.write_text(json.dumps(cell))
+    two = write_report(tmp_path)
+    assert "machine AMD EPYC x2, x86_64 x2." in two and "Cells from more than one machine" in two

@@ -69,6 +69,13 @@ def load_cells(results: Path) -> list[CellResult]:
     return cells
 
 
+def machine_label(machine: dict) -> str:
+    """E.g. ``"AMD EPYC x2"``; cells written before the CPU model was recorded show the platform's
+    processor field (``"x86_64 x2"``)."""
+    cuda = f" + {machine['cuda']}" if machine.get("cuda") else ""
+    return f"{machine.get('cpu_model') or machine['processor']} x{machine['cpu_count']}{cuda}"
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
@@ -537,19 +544,22 @@ def write_report(
     mixed = sorted(
         t for t in {c.key[0] for c in cells} if len({c.data["signature"] for c in cells if c.key[0] == t}) > 1
     )
-    machines = sorted(
-        {
-            f"{c.data['machine']['processor']} x{c.data['machine']['cpu_count']}"
-            f"{' + ' + c.data['machine']['cuda'] if c.data['machine']['cuda'] else ''}"
-            for c in cells
-        }
-    )
+    machines = sorted({machine_label(c.data["machine"]) for c in cells})
     dates = sorted(c.data["finished"][:10] for c in cells)
     lines += [
         f"{len(cells)} cells, finished {dates[0]} .. {dates[-1]}; code {', '.join(commits)}; "
         f"grid settings {', '.join(settings)}"
         f"{f' (MIXED: cells of {mixed} come from different settings)' if mixed else ''}; "
         f"machine {', '.join(machines)}.",
+        *(
+            [
+                "Cells from more than one machine: the simulator's floating point follows the CPU, so the same "
+                "seeded episode can play out differently on each; compare methods within a machine (a training "
+                "seed's cells) before across them."
+            ]
+            if len(machines) > 1
+            else []
+        ),
         *([f"Including {'; '.join(pool_notes)}."] if pool_notes else []),
         "",
         "## Success per method (ranked checkpoints x training seeds x evaluation episodes)",

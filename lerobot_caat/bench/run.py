@@ -71,12 +71,35 @@ def _git_commit(cwd: Path = Path(__file__).parent) -> str:
         return "unknown"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what ``platform`` knows. MuJoCo's floating point
+    follows the CPU, so the same seeded rollout can differ by a step between machines: a grid records it."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _version(package: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(package)
+    except PackageNotFoundError:
+        return None
+
+
 def machine_description() -> dict:
     import torch
 
     return {
         "hostname": platform.node(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_model": cpu_model(),
+        "mujoco": _version("mujoco"),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
