@@ -719,6 +719,7 @@ def test_report_names_each_machine_and_warns_when_cells_come_from_several(tmp_pa
     shutil.copytree(src, tmp_path / "cells")
     one = write_report(tmp_path)
     assert "machine x86_64 x2." in one and "more than one machine" not in one
+    assert "n/a: fewer than 5 degrees of freedom for the seed term" in one  # 2 methods x 2 seeds: 2
     path = sorted((tmp_path / "cells").glob("*.json"))[0]
     cell = json.loads(path.read_text())
     cell["machine"]["cpu_model"] = "AMD EPYC"

@@ -32,9 +32,9 @@ MM_METRICS = {"insertion_offset_error", "release_gap"}
 # Metrics the tasks leave at -1 when what they measure never happened (the tube never reached the rim, the
 # bottle was never released): a median over them would mix the sentinel in, so they are left out and counted.
 EVENT_METRICS = {"insertion_offset_error", "release_gap", "press_depth"}
-# Fewest (task, method) groups with two seeds from which the report pools a seed variance for its widened
-# intervals (``lerobot_caat.bench.variance``); below it that column reads n/a.
-MIN_NOISE_GROUPS = 5
+# Fewest degrees of freedom of the pooled seed variance (a method with k training seeds gives k - 1, see
+# ``lerobot_caat.bench.variance``) for the report's widened intervals; below it that column reads n/a.
+MIN_SEED_DF = 5
 
 
 @dataclass
@@ -439,7 +439,7 @@ class RunNoise:
     @classmethod
     def of(cls, cells: list[CellResult]) -> RunNoise | None:
         comp = variance.components(variance.by_seed(cells))
-        if comp["seed_groups"] < MIN_NOISE_GROUPS or comp["var_ckpt"] != comp["var_ckpt"]:
+        if comp["df_seed"] < MIN_SEED_DF or comp["var_ckpt"] != comp["var_ckpt"]:
             return None
         return cls(comp, min(len(c.data["ranked_checkpoints"]) for c in cells))
 
@@ -642,7 +642,12 @@ def write_report(
         "",
         "The 95% interval is over evaluation episodes. *With checkpoints and seeds* adds the run-to-run variance "
         "that interval leaves out, pooled over this report's cells ("
-        + (noise.describe() if noise else f"n/a: fewer than {MIN_NOISE_GROUPS} methods with two seeds")
+        + (
+            noise.describe()
+            if noise
+            else f"n/a: fewer than {MIN_SEED_DF} degrees of freedom for the seed term, one per method with two "
+            "seeds, k - 1 with k"
+        )
         + "; `python -m lerobot_caat.bench.variance`).",
         "",
         "| task | demos | method | minus | training seeds | difference (points) | 95% interval | "
