@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import functools
 import json
-import platform
 import statistics
 import subprocess
 from datetime import UTC, datetime
@@ -39,6 +38,7 @@ from policy_setup import argument_parser, build, policy_fields
 from timing import paired_ratio, run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
+from lerobot_caat.bench.run import cpu_model
 from lerobot_caat.core import token_packing
 from lerobot_caat.core.tactile_tokenizer import CAATModule
 
@@ -187,7 +187,7 @@ def main() -> None:
         commit = "?"
     stamp = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(
-        f"\n{stamp} | {platform.processor() or platform.machine()} | torch {torch.__version__} | "
+        f"\n{stamp} | {cpu_model()} | torch {torch.__version__} | "
         f"threads {torch.get_num_threads()} | device {args.device} | commit {commit} | {args.config} "
         f"{' '.join(args.set)} | batch {args.batch} | {args.rounds} rounds | "
         f"caat train keep ratio {statistics.mean(keep_ratios) if keep_ratios else float('nan'):.3f}\n"

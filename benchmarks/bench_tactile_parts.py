@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -26,6 +25,7 @@ import torch
 import torchvision
 from torch import nn
 
+from lerobot_caat.bench.run import cpu_model
 from lerobot_caat.core.contact_detector import ContactDetector
 from lerobot_caat.core.tactile_encoder import PatchTactileEncoder, patch_linear
 
@@ -64,7 +64,7 @@ def main() -> None:
     image = torch.rand(1, 3, *args.camera)
 
     print(
-        f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC} | {platform.processor() or platform.machine()} | torch "
+        f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC} | {cpu_model()} | torch "
         f"{torch.__version__} | threads {torch.get_num_threads()} | {args.config}: tactile {size}, patch "
         f"{patch}, encoder dim {dim}, {args.sensors} sensors\n"
     )
