@@ -28,6 +28,7 @@ the episode part of a difference held at its 2-seed value.
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import statistics
 import sys
@@ -127,29 +128,24 @@ def components(groups, task: str | None = None, from_step: int | None = None) ->
     var_ckpt = max(0.0, statistics.mean(ckpt_terms)) if ckpt_terms else float("nan")
     groups_with_seeds = 0
     for seeds in groups.values():
+        scores = {s: cell.episode_scores() for s, cell in seeds.items()}
+        ranked = {s: len(cell.data["ranked_checkpoints"]) for s, cell in seeds.items()}
         # Seeds evaluated on other episodes than their siblings make no paired seed difference: each set of
         # seeds sharing one episode list is a sample of its own.
         by_episodes: dict[tuple[int, ...], list[int]] = defaultdict(list)
         for s in sorted(seeds):
-            by_episodes[tuple(sorted(seeds[s].episode_scores()))].append(s)
-        counted = False
-        for sample in by_episodes.values():
-            if len(sample) < 2:
-                continue
+            by_episodes[tuple(sorted(scores[s]))].append(s)
+        samples = [sample for sample in by_episodes.values() if len(sample) >= 2]
+        groups_with_seeds += bool(samples)
+        for sample in samples:
             terms = []
-            for i, sa in enumerate(sample):
-                for sb in sample[i + 1 :]:
-                    d, noise = _var_mean_of_differences(
-                        seeds[sa].episode_scores(), seeds[sb].episode_scores()
-                    )
-                    ranked = [len(seeds[s].data["ranked_checkpoints"]) for s in (sa, sb)]
-                    # Each seed's mean over its C ranked checkpoints carries var_ckpt / C of checkpoint noise.
-                    terms.append((d * d - noise - var_ckpt * sum(1 / c for c in ranked)) / 2)
+            for sa, sb in itertools.combinations(sample, 2):
+                d, noise = _var_mean_of_differences(scores[sa], scores[sb])
+                # Each seed's mean over its C ranked checkpoints carries var_ckpt / C of checkpoint noise.
+                terms.append((d * d - noise - var_ckpt * (1 / ranked[sa] + 1 / ranked[sb])) / 2)
             # k seeds: the mean over their k (k - 1) / 2 pairs is the sample variance of the seed means (less
             # the noise terms), with k - 1 degrees of freedom; for two seeds it is the single pair.
             seed_terms.append((statistics.mean(terms), len(sample) - 1))
-            counted = True
-        groups_with_seeds += counted
     df_seed = sum(df for _, df in seed_terms)
     raw_seed = sum(t * df for t, df in seed_terms) / df_seed if seed_terms else float("nan")
     return {
