@@ -572,7 +572,9 @@ def test_variance_components_subtract_the_episode_noise_they_can_see():
     assert abs(comp["raw_var_seed"] - sum(seed_terms) / 2) < 1e-12
     assert comp["var_seed"] == max(0.0, sum(seed_terms) / 2)
 
-    mean, report, wider, seeds = seed_aware_difference(cells, "T", 100, "concat_dtm", "camera_only", comp)
+    mean, report, wider, seeds, extra = seed_aware_difference(
+        cells, "T", 100, "concat_dtm", "camera_only", comp
+    )
     assert seeds == [1000, 1001] and abs(mean - (0.525 - 0.30)) < 1e-12
     assert wider[0] < report[0] < mean < report[1] < wider[1]
 
@@ -640,6 +642,52 @@ def test_variance_cli_reproduces_the_reports_intervals_and_widens_them(capsys):
     assert lo < -3.1 and hi > 1.4
     with pytest.raises(SystemExit, match="unknown method 'nope'"):
         main(["--results", str(results), "--pairs", "nope:concat_dtm"])
+
+
+def test_seeds_needed_is_the_normal_power_formula_rounded_up():
+    """S = (z_0.975 + z_power)^2 V / d^2: a variance that makes it exactly 7 gives 7, a hair more gives 8;
+    halving the difference quadruples the seeds; bad arguments name themselves."""
+    from statistics import NormalDist
+
+    from lerobot_caat.bench.variance import seeds_needed
+
+    z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(0.8)
+    exact = 0.1**2 * 7 / z**2
+    assert seeds_needed(0.1, exact) == 7
+    assert seeds_needed(0.1, exact * 1.001) == 8
+    assert seeds_needed(0.05, exact) == 28
+    assert seeds_needed(0.1, 1e-9) == 1
+    z90 = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(0.9)
+    assert seeds_needed(0.1, 0.1**2 * 3 / z90**2, power=0.9) == 3
+    with pytest.raises(ValueError, match="difference must be > 0"):
+        seeds_needed(0.0, exact)
+    with pytest.raises(ValueError, match=r"power must be in \[0.5, 1\)"):
+        seeds_needed(0.1, exact, power=1.0)
+
+
+def test_variance_cli_sizes_a_ranking_from_the_measured_terms(capsys):
+    """On the committed EMA cells (4 seeds of concat and CAAT on LiftBottle) the sizing column is the
+    formula on that row's own per-seed variance (episode term x seeds + run term x seeds): 18 / 5 seeds per
+    method for 5 / 10 points, the numbers docs/results.md quotes."""
+    from pathlib import Path
+
+    from lerobot_caat.bench.variance import collect, components, main, seed_aware_difference, seeds_needed
+
+    root = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    results = [root / "cpu_lift_ema", root / "cpu_lift_ema_seeds"]
+    main(["--results", *map(str, results), "--pairs", "caat_numerical_dtm:concat_dtm"])
+    row = next(
+        line for line in capsys.readouterr().out.splitlines() if line.startswith("| LiftBottle-v0 | 100")
+    )
+    groups = collect(results)
+    comp = components(groups)
+    _, (lo, hi), _, seeds, extra = seed_aware_difference(
+        groups, "LiftBottle-v0", 100, "caat_numerical_dtm", "concat_dtm", comp
+    )
+    per_seed = len(seeds) * (((hi - lo) / (2 * 1.96)) ** 2 + extra)
+    expected = f"{seeds_needed(0.05, per_seed)} / {seeds_needed(0.10, per_seed)}"
+    assert expected == "18 / 5"
+    assert row.rstrip(" |").endswith(expected)
 
 
 def test_variance_checkpoint_term_from_a_step_uses_consecutive_evaluated_checkpoints():

@@ -16,7 +16,9 @@ given it can. For a cell (one training seed) with ranked checkpoints k1, k2 eval
 Both are pooled (one degree of freedom per checkpoint pair / per extra seed) and truncated at 0. A paired difference
 between two methods with S seeds each then has, beside the report's episode variance, the seed-and-checkpoint
 variance 2 (var_seed + var_ckpt / C) / S. ``main`` prints the components and, for the requested method
-pairs, the reports' interval next to one that adds that term (t quantile with the pooled degrees of freedom).
+pairs, the reports' interval next to one that adds that term (t quantile with the pooled degrees of freedom),
+and how many seeds per method would resolve a 5- or 10-point difference at 80% power at that row's measured
+noise (``seeds_needed``).
 
     python -m lerobot_caat.bench.variance --results benchmarks/results/cpu_main benchmarks/results/cpu_lift_variants
 
@@ -46,6 +48,11 @@ if TYPE_CHECKING:
 _T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23}
 _T95 |= {11: 2.20, 12: 2.18, 13: 2.16, 14: 2.14, 15: 2.13, 16: 2.12, 17: 2.11, 18: 2.10, 19: 2.09, 20: 2.09}
 _T95 |= {25: 2.06, 30: 2.04}
+
+
+# The sizing column: seeds per method that resolve a paired difference of these sizes (points) at this power.
+SIZING_POINTS = (5, 10)
+SIZING_POWER = 0.8
 
 
 def t95(df: int) -> float:
@@ -159,7 +166,8 @@ def components(groups, task: str | None = None, from_step: int | None = None) ->
 
 
 def seed_aware_difference(groups, task, demos, a, b, comp):
-    """(mean difference a - b, report interval, interval with the seed-and-checkpoint term, seeds)."""
+    """(mean difference a - b, report interval, interval with the seed-and-checkpoint term, seeds, that term's
+    variance)."""
     ca, cb = groups[(task, demos, a)], groups[(task, demos, b)]
     common = sorted(set(ca) & set(cb))
     if not common:
@@ -170,13 +178,28 @@ def seed_aware_difference(groups, task, demos, a, b, comp):
     _, xa, xb = _paired_scores(list(ca.values()), list(cb.values()))  # the report's own pairing
     mean, lo, hi = paired_difference(xa, xb)
     extra = run_variance(comp, len(common), checkpoints)
-    return mean, (lo, hi), widen(mean, lo, hi, extra, comp), common
+    return mean, (lo, hi), widen(mean, lo, hi, extra, comp), common, extra
 
 
 def run_variance(comp: dict[str, float], seeds: int, checkpoints: int) -> float:
     """Seed-and-checkpoint variance of a paired difference between two methods with ``seeds`` training seeds
     x ``checkpoints`` ranked checkpoints each (fractions squared)."""
     return 2 * (comp["var_seed"] + comp["var_ckpt"] / checkpoints) / seeds
+
+
+def seeds_needed(difference: float, variance_per_seed: float, power: float = 0.8) -> int:
+    """Training seeds per method for a two-sided 5% test of a paired difference of ``difference`` (a
+    fraction) to reach ``power``, when the difference's variance with S seeds per method is
+    ``variance_per_seed / S`` (seed, checkpoint and episode terms of one seed; normal approximation:
+    S = (z_0.975 + z_power)^2 variance_per_seed / difference^2, rounded up; the t quantile asks a little more)."""
+    if difference <= 0:
+        raise ValueError(f"seeds_needed: difference must be > 0, got {difference}.")
+    if not 0.5 <= power < 1:
+        raise ValueError(f"seeds_needed: power must be in [0.5, 1), got {power}.")
+    from statistics import NormalDist
+
+    z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(power)
+    return max(1, math.ceil(z * z * variance_per_seed / difference**2 - 1e-9))
 
 
 def widen(mean: float, lo: float, hi: float, extra: float, comp: dict[str, float]) -> tuple[float, float]:
@@ -232,9 +255,16 @@ def main(argv: list[str] | None = None) -> None:
             f"| seeds and checkpoints in a paired difference, {s} seeds x 2 checkpoints per method | {sd:.1f} | |"
         )
     print(
-        "\n| task | demos | difference | points | report's 95% (episodes) | with seeds and checkpoints | seeds |"
+        "\n| task | demos | difference | points | report's 95% (episodes) | with seeds and checkpoints | seeds "
+        f"| seeds per method for {SIZING_POINTS[0]} / {SIZING_POINTS[1]} points ({SIZING_POWER:.0%} power) |"
     )
-    print("|---|---:|---|---:|---|---|---|")
+    print("|---|---:|---|---:|---|---|---|---:|")
+
+    def sizing(variance_per_seed: float) -> str:
+        if math.isnan(variance_per_seed):
+            return "n/a"
+        return " / ".join(str(seeds_needed(p / 100, variance_per_seed, SIZING_POWER)) for p in SIZING_POINTS)
+
     for pair in args.pairs:
         a, b = pair.split(":")
         for unknown in {a, b} - set(METHODS):
@@ -242,12 +272,15 @@ def main(argv: list[str] | None = None) -> None:
         where = sorted({(t, d) for (t, d, m) in groups if m == a and (t, d, b) in groups})
         rows = []
         for task, demos in where:
-            mean, (lo, hi), (slo, shi), seeds = seed_aware_difference(groups, task, demos, a, b, comp)
-            rows.append((mean, (hi - lo) / (2 * 1.96), len(seeds)))
+            mean, (lo, hi), (slo, shi), seeds, extra = seed_aware_difference(groups, task, demos, a, b, comp)
+            se_episodes = (hi - lo) / (2 * 1.96)
+            # One seed's share: the episode term measured with S seeds is (per seed) / S, as is the run term.
+            per_seed = len(seeds) * (se_episodes**2 + extra)
+            rows.append((mean, se_episodes, extra, per_seed))
             print(
                 f"| {task} | {demos} | {METHODS[a][0]} minus {METHODS[b][0]} | {100 * mean:+.1f} | "
                 f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | [{100 * slo:+.1f}, {100 * shi:+.1f}] | "
-                f"{', '.join(map(str, seeds))} |"
+                f"{', '.join(map(str, seeds))} | {sizing(per_seed)} |"
             )
         if len(rows) > 1:
             # The mean of the tasks' differences (equal episodes per task): variances add with weight 1/T^2.
@@ -255,10 +288,12 @@ def main(argv: list[str] | None = None) -> None:
             mean = sum(r[0] for r in rows) / t
             se_episodes = math.sqrt(sum(r[1] ** 2 for r in rows)) / t
             lo, hi = mean - 1.96 * se_episodes, mean + 1.96 * se_episodes
-            wlo, whi = widen(mean, lo, hi, sum(run_variance(comp, r[2], 2) for r in rows) / t**2, comp)
+            wlo, whi = widen(mean, lo, hi, sum(r[2] for r in rows) / t**2, comp)
+            per_seed = sum(r[3] for r in rows) / t**2
             print(
                 f"| mean of {t} tasks | | {METHODS[a][0]} minus {METHODS[b][0]} | {100 * mean:+.1f} | "
-                f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | [{100 * wlo:+.1f}, {100 * whi:+.1f}] | |"
+                f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | [{100 * wlo:+.1f}, {100 * whi:+.1f}] | | "
+                f"{sizing(per_seed)} (each task) |"
             )
 
 
