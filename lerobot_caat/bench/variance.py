@@ -196,9 +196,8 @@ def seeds_needed(difference: float, variance_per_seed: float, power: float = 0.8
         raise ValueError(f"seeds_needed: difference must be > 0, got {difference}.")
     if not 0.5 <= power < 1:
         raise ValueError(f"seeds_needed: power must be in [0.5, 1), got {power}.")
-    from statistics import NormalDist
-
-    z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(power)
+    normal = statistics.NormalDist()
+    z = normal.inv_cdf(0.975) + normal.inv_cdf(power)
     return max(1, math.ceil(z * z * variance_per_seed / difference**2 - 1e-9))
 
 
