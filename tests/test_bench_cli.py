@@ -245,6 +245,10 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     scheduled["scheduler"] = {"type": "cosine_decay_with_warmup", "num_decay_steps": 4}
     config.write_text(json.dumps(scheduled))
     assert GridRunner(GridConfig.from_json(short_grid)).reusable_run(cell) is None
+    # A constant rate after warm-up (Diffusion Policy's curves) does not depend on the run's length.
+    scheduled["scheduler"] = {"type": "diffuser", "name": "constant_with_warmup", "num_warmup_steps": 2}
+    config.write_text(json.dumps(scheduled))
+    assert GridRunner(GridConfig.from_json(short_grid)).reusable_run(cell)["grid"] == "tiny"
 
     # A grid that changes one setting is paired against this one (`compare_to`): same cells, same seeds.
     other = json.loads(grid.read_text())

@@ -774,3 +774,30 @@ def test_report_names_each_machine_and_warns_when_cells_come_from_several(tmp_pa
     path.write_text(json.dumps(cell))
     two = write_report(tmp_path)
     assert "machine AMD EPYC x2, x86_64 x2." in two and "Cells from more than one machine" in two
+
+
+def test_length_free_schedules_give_the_same_rates_however_long_the_run():
+    """`train_runs_from` reuses a longer run's checkpoint only under a schedule whose rates do not depend on
+    the run's length: checked against LeRobot's own scheduler build, and a cosine schedule is refused."""
+    import torch
+    from lerobot.optim.schedulers import DiffuserSchedulerConfig
+
+    from lerobot_caat.bench.run import LENGTH_FREE_DIFFUSER_SCHEDULES, schedule_is_length_free
+
+    def rates(name: str, run_length: int) -> list[float]:
+        optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1e-4)
+        scheduler = DiffuserSchedulerConfig(name=name, num_warmup_steps=5).build(optimizer, run_length)
+        out = []
+        for _ in range(20):
+            optimizer.step()
+            scheduler.step()
+            out.append(scheduler.get_last_lr()[0])
+        return out
+
+    for name in LENGTH_FREE_DIFFUSER_SCHEDULES:
+        assert rates(name, 20) == rates(name, 2000), name
+        assert schedule_is_length_free({"type": "diffuser", "name": name, "num_warmup_steps": 500})
+    assert rates("cosine", 20) != rates("cosine", 2000)
+    assert schedule_is_length_free(None)
+    assert not schedule_is_length_free({"type": "diffuser", "name": "cosine", "num_warmup_steps": 500})
+    assert not schedule_is_length_free({"type": "cosine_decay_with_warmup", "num_decay_steps": 4})

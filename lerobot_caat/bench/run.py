@@ -12,7 +12,8 @@ the tactile ablations on the last checkpoint). Its result is one JSON file,
 ``<results_dir>/<name>/cells/<cell_id>.json``, written atomically when the cell is complete and never
 recomputed: delete the file to redo a cell. An interrupted training run resumes from its last checkpoint
 (``lerobot-train --resume=true``). A cell whose run another grid already trained further (``train_runs_from``:
-the same command except its length, no learning-rate schedule) evaluates that run's checkpoints instead of
+the same command except its length, no learning-rate schedule or one that does not depend on the run's
+length) evaluates that run's checkpoints instead of
 training again. Cells are independent jobs: they run in sequence here by default, or are
 submitted through submitit (``--launcher=slurm``; ``--launcher=debug`` runs them through submitit's in-process
 executor, which is what the tests use).
@@ -303,8 +304,10 @@ class GridRunner:
             if _without_run_length(command) != own or not all(c.exists() for c in checkpoints):
                 continue
             trained = json.loads((checkpoints[-1] / "train_config.json").read_text())
-            if trained["steps"] < self.grid.steps_for(cell.task) or trained.get("scheduler") is not None:
-                continue  # a schedule depends on the run's length: its checkpoint S is not a run to S
+            if trained["steps"] < self.grid.steps_for(cell.task) or not schedule_is_length_free(
+                trained.get("scheduler")
+            ):
+                continue  # a schedule that depends on the run's length: its checkpoint S is not a run to S
             return {"grid": name, "train_dir": str(run), "train_command": command}
         return None
 
@@ -453,6 +456,19 @@ class GridRunner:
         }
         _write_json_atomic(path, result)
         return path
+
+
+# diffusers' schedules (LeRobot's `DiffuserSchedulerConfig` passes `name` to `diffusers.get_scheduler`) whose
+# rate at step s ignores `num_training_steps`: a longer run's checkpoint at S is what a run of S steps saves.
+LENGTH_FREE_DIFFUSER_SCHEDULES = ("constant", "constant_with_warmup")
+
+
+def schedule_is_length_free(scheduler: dict | None) -> bool:
+    """Whether a checkpoint's ``train_config.json`` ``scheduler`` gives the same rates however long the run:
+    none (ACT's presets) or a diffusers constant schedule, with or without warm-up."""
+    if scheduler is None:
+        return True
+    return scheduler.get("type") == "diffuser" and scheduler.get("name") in LENGTH_FREE_DIFFUSER_SCHEDULES
 
 
 def _without_run_length(command: list[str]) -> list[str]:
