@@ -13,10 +13,9 @@ the tactile ablations on the last checkpoint). Its result is one JSON file,
 recomputed: delete the file to redo a cell. An interrupted training run resumes from its last checkpoint
 (``lerobot-train --resume=true``). A cell whose run another grid already trained further (``train_runs_from``:
 the same command except its length, no learning-rate schedule or one that does not depend on the run's
-length) evaluates that run's checkpoints instead of
-training again. Cells are independent jobs: they run in sequence here by default, or are
-submitted through submitit (``--launcher=slurm``; ``--launcher=debug`` runs them through submitit's in-process
-executor, which is what the tests use).
+length) evaluates that run's checkpoints instead of training again. Cells are independent jobs: they run in
+sequence here by default, or are submitted through submitit (``--launcher=slurm``; ``--launcher=debug`` runs
+them through submitit's in-process executor, which is what the tests use).
 """
 
 from __future__ import annotations
