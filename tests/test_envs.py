@@ -58,6 +58,23 @@ def test_gym_make_registered_id_and_time_limit():
     env.close()
 
 
+def test_closing_or_dropping_one_env_leaves_another_envs_frames_intact():
+    """Freeing one env's renderer must not delete a live env's GL objects (its frames came out black)."""
+    import gc
+
+    closed, dropped = make("LiftBottle-v0"), make("LiftBottle-v0")
+    closed.reset(seed=0)
+    dropped.reset(seed=0)
+    live = make("LiftBottle-v0")
+    expected = live.reset(seed=0)[0]["pixels"]["front"]  # the live env's context is now the current one
+    closed.close()
+    np.testing.assert_array_equal(live.reset(seed=0)[0]["pixels"]["front"], expected)
+    del dropped  # never closed: the renderer frees itself in __del__
+    gc.collect()
+    np.testing.assert_array_equal(live.reset(seed=0)[0]["pixels"]["front"], expected)
+    live.close()
+
+
 @pytest.mark.parametrize("task", ["LiftBottle-v0", "InsertTube-v0"])
 def test_deterministic_per_seed(task):
     a, b = make(task), make(task)

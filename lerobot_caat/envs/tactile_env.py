@@ -63,6 +63,22 @@ from gymnasium import spaces  # noqa: E402
 from lerobot_caat.envs.tasks import make_task  # noqa: E402
 
 
+class CameraRenderer(mujoco.Renderer):
+    """``mujoco.Renderer`` that frees its GL objects in its own GL context.
+
+    ``mujoco.Renderer.close`` (also run by ``__del__``) frees the ``MjrContext`` on whatever context is current,
+    i.e. the one of the renderer that rendered last; ids are numbered per context, so closing or garbage-
+    collecting one env's renderer deleted another live env's framebuffer and its later frames came out black
+    (mujoco 3.17, google-deepmind/mujoco#1186). Making the context current first confines the frees to it.
+    """
+
+    def close(self) -> None:
+        gl_context = getattr(self, "_gl_context", None)  # absent when __init__ failed part-way
+        if gl_context is not None and getattr(self, "_mjr_context", None) is not None:
+            gl_context.make_current()
+        super().close()
+
+
 # ----------------------------------------------------------------------------------------------------------
 # GelSight-like rendering
 # ----------------------------------------------------------------------------------------------------------
@@ -298,8 +314,8 @@ class CaatTactileEnv(gym.Env):
         self.task_spec.bind(self)
 
         self.gel = GelSightRenderer(self.tac_h, self.tac_w)
-        self._renderer: mujoco.Renderer | None = None
-        self._vis_renderer: mujoco.Renderer | None = None
+        self._renderer: CameraRenderer | None = None
+        self._vis_renderer: CameraRenderer | None = None
         self._cam_id = self.model.camera("front").id
 
         self.observation_space = self._observation_space()
@@ -547,7 +563,7 @@ class CaatTactileEnv(gym.Env):
 
     def _camera(self) -> np.ndarray:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.obs_h, self.obs_w)
+            self._renderer = CameraRenderer(self.model, self.obs_h, self.obs_w)
         self._renderer.update_scene(self.data, camera=self._cam_id)
         return self._renderer.render().copy()
 
@@ -636,7 +652,7 @@ class CaatTactileEnv(gym.Env):
         tactile images of the last observation and the pads' contact state in a panel on the right
         (``visualization_height`` x ``visualization_width + visualization_height // 2``)."""
         if self._vis_renderer is None:
-            self._vis_renderer = mujoco.Renderer(self.model, self.vis_h, self.vis_w)
+            self._vis_renderer = CameraRenderer(self.model, self.vis_h, self.vis_w)
         self._vis_renderer.update_scene(self.data, camera=self._cam_id)
         scene = self._vis_renderer.render().copy()
         if not self.render_tactile:
