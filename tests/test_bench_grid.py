@@ -801,3 +801,72 @@ def test_length_free_schedules_give_the_same_rates_however_long_the_run():
     assert schedule_is_length_free(None)
     assert not schedule_is_length_free({"type": "diffuser", "name": "cosine", "num_warmup_steps": 500})
     assert not schedule_is_length_free({"type": "cosine_decay_with_warmup", "num_decay_steps": 4})
+
+
+def test_a_cell_a_pool_with_grid_finished_with_the_same_settings_is_done_and_not_trained_again(
+    tmp_path, monkeypatch, capsys
+):
+    """Pooled grid `earlier` holds concat seed 1000 (same settings) and CAAT seed 1000 with other settings:
+    the first is done here (dry run says where; run_cell returns its JSON and trains nothing), the second and
+    every cell no grid holds are to run."""
+    import shutil
+
+    from lerobot_caat.bench.grid import Cell
+    from lerobot_caat.bench.run import GridRunner, main
+
+    monkeypatch.chdir(ROOT)
+    raw = json.loads((ROOT / "benchmarks/grids/cpu_lift_ema_seeds15.json").read_text())
+    raw.update(
+        name="later",
+        methods=["concat_dtm", "caat_numerical_dtm"],
+        train_seeds=[1000, 1001],
+        pool_with=["earlier"],
+        results_dir=str(tmp_path / "results"),
+        work_dir=str(tmp_path / "work"),
+        figures_dir=str(tmp_path / "figures"),
+    )
+    grid_path = tmp_path / "later.json"
+    grid_path.write_text(json.dumps(raw))
+    src = ROOT / "benchmarks/results/cpu_lift_ema/cells"
+    earlier = tmp_path / "results" / "earlier" / "cells"
+    earlier.mkdir(parents=True)
+    concat = "LiftBottle-v0__concat_dtm__100demos__seed1000"
+    caat = "LiftBottle-v0__caat_numerical_dtm__100demos__seed1000"
+    shutil.copy(src / f"{concat}.json", earlier)
+    changed = json.loads((src / f"{caat}.json").read_text())
+    changed["signature"] = "somethingelse"
+    (earlier / f"{caat}.json").write_text(json.dumps(changed))
+
+    main([f"--config={grid_path}", "--dry_run"])
+    lines = capsys.readouterr().out.splitlines()
+    assert f"done  {concat}  (finished in grid earlier, pooled)" in lines
+    assert f"todo  {caat}" in lines
+    assert "todo  LiftBottle-v0__concat_dtm__100demos__seed1001" in lines
+    assert lines[-1] == "1 of 4 cells done"
+
+    runner = GridRunner(GridConfig.from_json(grid_path))
+    assert runner.run_cell(Cell("LiftBottle-v0", "concat_dtm", 100, 1000)) == earlier / f"{concat}.json"
+    assert not (tmp_path / "work").exists() and not (tmp_path / "results" / "later").exists()
+    # Its report, before any cell of its own, is the pooled cell's.
+    report = runner.report()
+    assert "Including 1 cells pooled from grid `earlier` (same settings)" in report
+    assert (tmp_path / "results" / "later" / "results.md").read_text() == report
+
+
+def test_cpu_lift_ema_seeds15_counts_every_earlier_ema_seed_as_done(monkeypatch):
+    """The 15-seed ranking extends the two EMA grids of seeds 1002-1006: each of their cells has its settings (else it would be
+    trained again and the report would mark the grid MIXED)."""
+    from lerobot_caat.bench.run import GridRunner
+
+    monkeypatch.chdir(ROOT)
+    grid = GridConfig.from_json(ROOT / "benchmarks/grids/cpu_lift_ema_seeds15.json")
+    earlier = {
+        p.stem
+        for name in grid.pool_with
+        for p in (ROOT / "benchmarks/results" / name / "cells").glob("*.json")
+    }
+    assert len(earlier) == 15
+    runner = GridRunner(grid)
+    cells = {c.cell_id: c for c in grid.cells()}
+    assert earlier <= set(cells)
+    assert all(runner.done_path(cells[cell_id]) is not None for cell_id in earlier)

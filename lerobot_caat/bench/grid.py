@@ -100,7 +100,9 @@ class GridConfig:
     compare_to: list[str] = field(default_factory=list)
     # Names of other grids under results_dir run with the same settings (the same signature) whose finished
     # cells of this grid's tasks and budgets join its tables and plots, never rerun from here: e.g. the DTM
-    # methods of `cpu_main` beside the no-DTM variants of `cpu_lift_variants` (the paper's Table 3).
+    # methods of `cpu_main` beside the no-DTM variants of `cpu_lift_variants` (the paper's Table 3). A cell this
+    # grid lists that one of them finished with the same settings is done here too: a grid that extends
+    # earlier seeds to a planned count lists them all and trains only the missing cells.
     pool_with: list[str] = field(default_factory=list)
     # Names of other grids (same work_dir) whose finished training run of the same cell id this grid
     # evaluates instead of training again, when that run is this cell's run continued: the same

@@ -706,6 +706,7 @@ def write_report(
     lines += performance_table(results, cells)
 
     md = "\n".join(lines) + "\n"
+    results.mkdir(parents=True, exist_ok=True)  # a grid whose cells so far are all pooled has no folder yet
     (results / "results.md").write_text(md)
     for name, rows in (("results.csv", csv_rows), ("results_cells.csv", cell_rows)):
         with (results / name).open("w", newline="") as fh:

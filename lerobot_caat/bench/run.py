@@ -13,9 +13,11 @@ the tactile ablations on the last checkpoint). Its result is one JSON file,
 recomputed: delete the file to redo a cell. An interrupted training run resumes from its last checkpoint
 (``lerobot-train --resume=true``). A cell whose run another grid already trained further (``train_runs_from``:
 the same command except its length, no learning-rate schedule or one that does not depend on the run's
-length) evaluates that run's checkpoints instead of training again. Cells are independent jobs: they run in
-sequence here by default, or are submitted through submitit (``--launcher=slurm``; ``--launcher=debug`` runs
-them through submitit's in-process executor, which is what the tests use).
+length) evaluates that run's checkpoints instead of training again, and a cell that a ``pool_with`` grid
+finished with the same settings is done here too (a grid extending earlier seeds lists them all). Cells are
+independent jobs: they run in sequence here by default, or are submitted through submitit
+(``--launcher=slurm``; ``--launcher=debug`` runs them through submitit's in-process executor, which is what
+the tests use).
 """
 
 from __future__ import annotations
@@ -174,6 +176,22 @@ class GridRunner:
     # ------------------------------------------------------------------ paths
     def cell_path(self, cell: Cell) -> Path:
         return self.results / "cells" / f"{cell.cell_id}.json"
+
+    def pooled_path(self, cell: Cell) -> Path | None:
+        """The cell's JSON in one of ``pool_with``'s grids, finished there with this grid's settings for its
+        task (the same signature): the same cell, which the report pools and the runner does not train again.
+        A same-named cell with other settings is not it (None)."""
+        signature = self.grid.signature_hash(cell.task)
+        for name in self.grid.pool_with:
+            path = Path(self.grid.results_dir) / name / "cells" / f"{cell.cell_id}.json"
+            if path.exists() and json.loads(path.read_text()).get("signature") == signature:
+                return path
+        return None
+
+    def done_path(self, cell: Cell) -> Path | None:
+        """Where the cell's finished JSON is (this grid's, else a pooled grid's); None while it is to run."""
+        own = self.cell_path(cell)
+        return own if own.exists() else self.pooled_path(cell)
 
     def _dataset_name(self, task: str) -> str:
         c = self.grid.collect
@@ -415,10 +433,11 @@ class GridRunner:
 
     # ------------------------------------------------------------------ one cell
     def run_cell(self, cell: Cell, progress: bool = True) -> Path:
-        """Run one cell unless its JSON exists; returns the JSON's path."""
+        """Run one cell unless it is done (here or in a ``pool_with`` grid); returns its JSON's path."""
+        done = self.done_path(cell)
+        if done is not None:
+            return done
         path = self.cell_path(cell)
-        if path.exists():
-            return path
         check_free_space(self.work, self.min_free_gb)
         log = self.train_dir(cell).with_suffix(".log")
         started = datetime.now(UTC).isoformat(timespec="seconds")
@@ -533,15 +552,17 @@ def main(argv: list[str] | None = None) -> None:
             runner.add_curve(cell)
         print(runner.report())
         return
-    todo = [c for c in cells if not runner.cell_path(c).exists()]
+    todo = [c for c in cells if runner.done_path(c) is None]
     if args.dry_run:
         for c in cells:
-            done = runner.cell_path(c).exists()
+            done = runner.done_path(c)
             reused = None if done else runner.reusable_run(c)
+            pooled = done is not None and done != runner.cell_path(c)
             print(
                 ("done  " if done else "todo  ")
                 + c.cell_id
                 + (f"  (evaluates grid {reused['grid']}'s training run)" if reused else "")
+                + (f"  (finished in grid {done.parent.parent.name}, pooled)" if pooled else "")
             )
         print(f"{len(cells) - len(todo)} of {len(cells)} cells done")
         return
