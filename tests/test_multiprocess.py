@@ -7,12 +7,14 @@ per-modality readout). ``CAAT_TEST_ALL_FUSION_MODES=1`` runs concat and gate too
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import signal
 import subprocess
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -35,23 +37,87 @@ def _backbone_flags(backbone: str, tokenizer: Path) -> list[str]:
     return tiny_cli_args(tokenizer)
 
 
+class RunTimedOutError(Exception):
+    """A command did not finish in time; every process it started has been killed."""
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every live descendant of ``pid``, by the parent links in /proc, whatever session or process group
+    it put itself in (torchrun starts each rank with ``start_new_session=True``, so killing torchrun's group
+    alone leaves the ranks running, holding the test's pipes open)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[-1].split()[1])
+        except (OSError, IndexError, ValueError):  # the process ended while being read
+            continue
+        children.setdefault(ppid, []).append(int(stat.parent.name))
+    found, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
 def _run_process_group(cmd: list[str], env: dict[str, str], timeout: int) -> subprocess.CompletedProcess:
-    """``subprocess.run(cmd)`` in a session of its own: on timeout the whole group (torchrun and every rank it
-    started) is killed, so no rank outlives the test, and the test fails with the output so far."""
+    """``subprocess.run(cmd)`` that, on timeout, kills every process the command started (its own group and
+    each descendant that left it, such as torchrun's ranks), so none outlives the test, and raises
+    :class:`RunTimedOutError` with the output so far."""
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
     )
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
+        # Descendants first: once their parent dies they are re-parented and can no longer be found.
+        for pid in _descendants(proc.pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
         os.killpg(proc.pid, signal.SIGKILL)
-        out, err = proc.communicate()
-        pytest.fail(f"{cmd[0]} did not finish in {timeout} s; its output:\n{(out + err)[-6000:]}")
+        out, err = proc.communicate(timeout=60)
+        raise RunTimedOutError(
+            f"{cmd[0]} did not finish in {timeout} s; its output:\n{(out + err)[-6000:]}"
+        ) from None
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+def _torchrun(
+    args: list[str], env: dict[str, str], tmp_path: Path
+) -> tuple[subprocess.CompletedProcess, Path, Path]:
+    """``torchrun --standalone --nproc-per-node=2 tests/instrumented_cli.py lerobot-train <args>`` with a
+    parameter dump per rank; returns the run, its output dir and its dump dir.
+
+    One timeout is run again, in fresh folders: torch's gloo process group can deadlock in its destructor
+    when a rank exits (the destructor holds the GIL while it waits for the group's worker thread, which
+    needs the GIL to free a finished barrier's tensors: pytorch/pytorch#56297, open), and lerobot-train
+    ends with a barrier right before it tears the group down. Seen once here (2026-12-23, the suite beside
+    a training run): rank 0 had finished, rank 1 hung in ``~ProcessGroupGloo`` after training. A second
+    timeout fails the test."""
+    for attempt in (1, 2):
+        out, dumps = tmp_path / f"ddp{attempt}", tmp_path / f"ranks{attempt}"
+        cmd = [
+            str(BIN / "torchrun"),
+            "--standalone",
+            "--nproc-per-node=2",
+            str(
+                ROOT / "tests" / "instrumented_cli.py"
+            ),  # the real lerobot-train, + a parameter dump per rank
+            "lerobot-train",
+            *args,
+            f"--output_dir={out}",
+        ]
+        try:
+            return _run_process_group(cmd, {**env, "PARAM_DUMP_DIR": str(dumps)}, timeout=300), out, dumps
+        except RunTimedOutError as timed_out:
+            if attempt == 2:
+                pytest.fail(str(timed_out))
+            warnings.warn(f"first torchrun attempt timed out, running it again: {timed_out}", stacklevel=2)
+    raise AssertionError("unreachable")
 
 
 @pytest.mark.parametrize("fusion", FUSIONS)
@@ -62,21 +128,12 @@ def test_torchrun_two_processes_end_with_identical_parameters(
     if backbone == "caat_pi0":
         pytest.importorskip("transformers")
     repo_id, root = tactile_dataset
-    out, dumps = tmp_path / "ddp", tmp_path / "ranks"
-    proc = _run_process_group(
+    proc, out, dumps = _torchrun(
         [
-            str(BIN / "torchrun"),
-            "--standalone",
-            "--nproc-per-node=2",
-            str(
-                ROOT / "tests" / "instrumented_cli.py"
-            ),  # the real lerobot-train, + a parameter dump per rank
-            "lerobot-train",
             f"--policy.type={backbone}",
             f"--policy.fusion={fusion}",
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={root}",
-            f"--output_dir={out}",
             "--steps=2",
             "--batch_size=2",
             "--save_freq=2",
@@ -85,8 +142,8 @@ def test_torchrun_two_processes_end_with_identical_parameters(
             "--wandb.enable=false",
             *_backbone_flags(backbone, tokenizer),
         ],
-        env={**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PARAM_DUMP_DIR": str(dumps)},
-        timeout=600,
+        {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"},
+        tmp_path,
     )
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-6000:]
@@ -107,16 +164,24 @@ def _running(stat: Path) -> bool:
         return False
 
 
-def test_a_timed_out_run_leaves_no_process_of_its_group(tmp_path):
-    """The helper above kills the children too (torchrun's ranks), not only the process it started."""
-    pid_file = tmp_path / "child.pid"
-    with pytest.raises(pytest.fail.Exception, match="did not finish in 2 s"):
-        _run_process_group(
-            ["bash", "-c", f"sleep 60 & echo $! > {pid_file}; wait"], env=dict(os.environ), timeout=2
-        )
-    child = Path(f"/proc/{int(pid_file.read_text())}/stat")
-    # Gone, or a zombie waiting for init to reap it (state field "Z"): no longer running either way.
-    deadline = time.monotonic() + 5
-    while _running(child):
-        assert time.monotonic() < deadline, "the timed-out run's child process is still running"
-        time.sleep(0.05)
+def test_a_timed_out_run_leaves_no_process_it_started(tmp_path):
+    """The helper above kills every process the command started: a child in the command's process group and
+    one that moved to a session of its own (as torchrun's ranks do), both holding the output pipes open."""
+    import sys
+
+    grouped, detached = tmp_path / "grouped.pid", tmp_path / "detached.pid"
+    leave_session = (
+        f"import os, time; os.setsid(); open({str(detached)!r}, 'w').write(str(os.getpid())); time.sleep(60)"
+    )
+    script = f"sleep 60 & echo $! > {grouped}; {sys.executable} -c {leave_session!r} & wait"
+    start = time.monotonic()
+    with pytest.raises(RunTimedOutError, match="did not finish in 2 s"):
+        _run_process_group(["bash", "-c", script], env=dict(os.environ), timeout=2)
+    assert time.monotonic() - start < 30  # the detached child held the pipes: it was killed, not waited for
+    for pid_file in (grouped, detached):
+        child = Path(f"/proc/{int(pid_file.read_text())}/stat")
+        # Gone, or a zombie waiting for init to reap it (state field "Z"): no longer running either way.
+        deadline = time.monotonic() + 5
+        while _running(child):
+            assert time.monotonic() < deadline, f"the timed-out run's child {pid_file.stem} is still running"
+            time.sleep(0.05)
