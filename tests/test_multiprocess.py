@@ -17,6 +17,7 @@ import time
 import warnings
 from pathlib import Path
 
+import psutil
 import pytest
 from caat_test_utils import BIN, TINY_ACT, TINY_CAAT, TINY_DIFFUSION
 from safetensors.torch import load_file
@@ -41,25 +42,6 @@ class RunTimedOutError(Exception):
     """A command did not finish in time; every process it started has been killed."""
 
 
-def _descendants(pid: int) -> list[int]:
-    """Every live descendant of ``pid``, by the parent links in /proc, whatever session or process group
-    it put itself in (torchrun starts each rank with ``start_new_session=True``, so killing torchrun's group
-    alone leaves the ranks running, holding the test's pipes open)."""
-    children: dict[int, list[int]] = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            ppid = int(stat.read_text().rsplit(")", 1)[-1].split()[1])
-        except (OSError, IndexError, ValueError):  # the process ended while being read
-            continue
-        children.setdefault(ppid, []).append(int(stat.parent.name))
-    found, todo = [], [pid]
-    while todo:
-        for child in children.get(todo.pop(), []):
-            found.append(child)
-            todo.append(child)
-    return found
-
-
 def _run_process_group(cmd: list[str], env: dict[str, str], timeout: int) -> subprocess.CompletedProcess:
     """``subprocess.run(cmd)`` that, on timeout, kills every process the command started (its own group and
     each descendant that left it, such as torchrun's ranks), so none outlives the test, and raises
@@ -70,10 +52,11 @@ def _run_process_group(cmd: list[str], env: dict[str, str], timeout: int) -> sub
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        # Descendants first: once their parent dies they are re-parented and can no longer be found.
-        for pid in _descendants(proc.pid):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
+        # Descendants first, found by parent links whatever session they moved to (torchrun starts each rank
+        # with start_new_session=True, out of reach of its group): once their parent dies they are re-parented.
+        for child in psutil.Process(proc.pid).children(recursive=True):
+            with contextlib.suppress(psutil.NoSuchProcess):
+                child.kill()
         os.killpg(proc.pid, signal.SIGKILL)
         out, err = proc.communicate(timeout=60)
         raise RunTimedOutError(
