@@ -611,6 +611,53 @@ def test_variance_seed_term_of_more_than_two_seeds_is_their_sample_variance_less
     assert abs(comp["raw_var_seed"] - (2 * term3 + 1 * 0.0) / 3) < 1e-12
 
 
+def test_per_seed_difference_is_the_t_interval_over_the_seeds_differences(capsys):
+    """Three seeds whose differences are 0.1, 0.2 and 0.3 (nested successes, both checkpoints averaged): mean
+    0.2, SD 0.1, t quantile 4.30 at 2 degrees of freedom; the CLI prints that row, and one shared seed raises."""
+    import math
+
+    from lerobot_caat.bench.variance import main, per_seed_difference
+
+    cells = {
+        ("T", 100, "caat_numerical_dtm"): {
+            s: _synthetic_cell("T", "caat_numerical_dtm", s, [k, k + 2])
+            for s, k in ((1000, 50), (1001, 60), (1002, 70))
+        },
+        ("T", 100, "concat_dtm"): {
+            s: _synthetic_cell("T", "concat_dtm", s, [k - 2, k + 4])
+            for s, k in ((1000, 40), (1001, 40), (1002, 40))
+        },
+    }
+    mean, (lo, hi), seeds = per_seed_difference(cells, "T", 100, "caat_numerical_dtm", "concat_dtm")
+    half = 4.30 * 0.1 / math.sqrt(3)
+    assert seeds == [1000, 1001, 1002]
+    assert abs(mean - 0.2) < 1e-12 and abs(lo - (0.2 - half)) < 1e-12 and abs(hi - (0.2 + half)) < 1e-12
+    with pytest.raises(ValueError, match="share 1 training seed"):
+        per_seed_difference(
+            {**cells, ("T", 100, "gate_dtm"): {1000: _synthetic_cell("T", "gate_dtm", 1000, [10, 10])}},
+            "T",
+            100,
+            "gate_dtm",
+            "concat_dtm",
+        )
+
+    from pathlib import Path
+
+    results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    main(["--results", str(results / "cpu_lift_ema_seeds"), "--pairs", "caat_numerical_dtm:concat_dtm"])
+    out = capsys.readouterr().out.splitlines()
+    from lerobot_caat.bench.variance import collect
+
+    groups = collect([results / "cpu_lift_ema_seeds"])
+    mean, (lo, hi), seeds = per_seed_difference(
+        groups, "LiftBottle-v0", 100, "caat_numerical_dtm", "concat_dtm"
+    )
+    row = f"| LiftBottle-v0 | 100 | CAAT (numerical) + DTM minus Concat + DTM | {len(seeds)} | {100 * mean:+.1f} |"
+    assert any(
+        line.startswith(row) and line.endswith(f"[{100 * lo:+.1f}, {100 * hi:+.1f}] |") for line in out
+    )
+
+
 def test_variance_groups_keep_pooled_copies_once_and_other_settings_apart():
     from lerobot_caat.bench.variance import by_seed
 

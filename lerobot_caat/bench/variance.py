@@ -18,7 +18,9 @@ between two methods with S seeds each then has, beside the report's episode vari
 variance 2 (var_seed + var_ckpt / C) / S. ``main`` prints the components and, for the requested method
 pairs, the reports' interval next to one that adds that term (t quantile with the pooled degrees of freedom),
 and how many seeds per method would resolve a 5- or 10-point difference at 80% power at that row's measured
-noise (``seeds_needed``).
+noise (``seeds_needed``). A second table gives the plain alternative that assumes nothing about the
+components: the t interval over the per-seed differences (``per_seed_difference``; one value per shared training
+seed, the two methods' success over the same episodes and ranked checkpoints, seeds - 1 degrees of freedom).
 
     python -m lerobot_caat.bench.variance --results benchmarks/results/cpu_main benchmarks/results/cpu_lift_variants
 
@@ -181,6 +183,23 @@ def seed_aware_difference(groups, task, demos, a, b, comp):
     return mean, (lo, hi), widen(mean, lo, hi, extra, comp), common, extra
 
 
+def per_seed_difference(groups, task, demos, a, b) -> tuple[float, tuple[float, float], list[int]]:
+    """(mean over the shared training seeds of a's success minus b's, its 95% t interval with seeds - 1
+    degrees of freedom, the seeds). Each seed's difference is over the episodes both cells were evaluated on
+    and their ranked checkpoints, so the interval holds every noise term (episodes, checkpoints, seeds)
+    without modelling them, at the price of few degrees of freedom."""
+    ca, cb = groups[(task, demos, a)], groups[(task, demos, b)]
+    common = sorted(set(ca) & set(cb))
+    if len(common) < 2:
+        raise ValueError(
+            f"{a} and {b} share {len(common)} training seed(s) on {task} / {demos} demos; a t interval needs 2"
+        )
+    diffs = [_var_mean_of_differences(cb[s].episode_scores(), ca[s].episode_scores())[0] for s in common]
+    mean = statistics.mean(diffs)
+    half = t95(len(diffs) - 1) * statistics.stdev(diffs) / math.sqrt(len(diffs))
+    return mean, (mean - half, mean + half), common
+
+
 def run_variance(comp: dict[str, float], seeds: int, checkpoints: int) -> float:
     """Seed-and-checkpoint variance of a paired difference between two methods with ``seeds`` training seeds
     x ``checkpoints`` ranked checkpoints each (fractions squared)."""
@@ -293,6 +312,21 @@ def main(argv: list[str] | None = None) -> None:
                 f"| mean of {t} tasks | | {METHODS[a][0]} minus {METHODS[b][0]} | {100 * mean:+.1f} | "
                 f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | [{100 * wlo:+.1f}, {100 * whi:+.1f}] | | "
                 f"{sizing(per_seed)} (each task) |"
+            )
+    print(
+        "\n| task | demos | difference | seeds | mean of the per-seed differences | 95% t interval "
+        "(seeds - 1 degrees of freedom) |"
+    )
+    print("|---|---:|---|---:|---:|---|")
+    for pair in args.pairs:
+        a, b = pair.split(":")
+        for task, demos in sorted({(t, d) for (t, d, m) in groups if m == a and (t, d, b) in groups}):
+            if len(set(groups[(task, demos, a)]) & set(groups[(task, demos, b)])) < 2:
+                continue  # one shared seed: no spread to estimate
+            mean, (lo, hi), seeds = per_seed_difference(groups, task, demos, a, b)
+            print(
+                f"| {task} | {demos} | {METHODS[a][0]} minus {METHODS[b][0]} | {len(seeds)} | {100 * mean:+.1f} | "
+                f"[{100 * lo:+.1f}, {100 * hi:+.1f}] |"
             )
 
 
