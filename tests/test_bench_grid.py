@@ -614,7 +614,7 @@ def test_variance_seed_term_of_more_than_two_seeds_is_their_sample_variance_less
 def test_per_seed_difference_is_the_t_interval_over_the_seeds_differences(capsys):
     """Three seeds whose differences are 0.1, 0.2 and 0.3 (nested successes, both checkpoints averaged): mean
     0.2, SD 0.1, t quantile 4.30 at 2 degrees of freedom; the CLI prints that row, and one shared seed raises."""
-    import math
+    from pathlib import Path
 
     from lerobot_caat.bench.variance import main, per_seed_difference
 
@@ -641,20 +641,14 @@ def test_per_seed_difference_is_the_t_interval_over_the_seeds_differences(capsys
             "concat_dtm",
         )
 
-    from pathlib import Path
-
     results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
     main(["--results", str(results / "cpu_lift_ema_seeds"), "--pairs", "caat_numerical_dtm:concat_dtm"])
     out = capsys.readouterr().out.splitlines()
-    from lerobot_caat.bench.variance import collect
-
-    groups = collect([results / "cpu_lift_ema_seeds"])
-    mean, (lo, hi), seeds = per_seed_difference(
-        groups, "LiftBottle-v0", 100, "caat_numerical_dtm", "concat_dtm"
-    )
-    row = f"| LiftBottle-v0 | 100 | CAAT (numerical) + DTM minus Concat + DTM | {len(seeds)} | {100 * mean:+.1f} |"
-    assert any(
-        line.startswith(row) and line.endswith(f"[{100 * lo:+.1f}, {100 * hi:+.1f}] |") for line in out
+    # The committed cells' per-seed rates (both checkpoints averaged): CAAT 67.75 / 64.25, concat 69.25 / 61.25
+    # at seeds 1002 / 1003, so differences -1.5 and +3.0: mean +0.75, SD 3.18, t(1 df) 12.706 -> [-27.8, +29.3].
+    assert (
+        "| LiftBottle-v0 | 100 | CAAT (numerical) + DTM minus Concat + DTM | 2 | +0.8 | [-27.8, +29.3] |"
+        in out
     )
 
 
