@@ -520,6 +520,27 @@ def test_dtm_plot_pairs_each_fusion_with_and_without_masking(tmp_path):
     assert not (tmp_path / "figures" / "one_side" / "dtm_ablation.png").exists()
 
 
+def test_seed_difference_plot_needs_three_shared_seeds(tmp_path):
+    """The per-seed difference figure is drawn for a pair of methods with 3 shared training seeds (committed
+    cells of cpu_lift_ema_seeds15) and left out with 2, where the report's per-seed column says as much."""
+    import shutil
+    from pathlib import Path
+
+    from lerobot_caat.bench.report import write_report
+
+    cells = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_lift_ema_seeds15" / "cells"
+    for name, seeds in (("three", (1007, 1008, 1009)), ("two", (1007, 1008))):
+        (tmp_path / name / "cells").mkdir(parents=True)
+        for method in ("concat_dtm", "caat_numerical_dtm"):
+            for seed in seeds:
+                cell = f"LiftBottle-v0__{method}__100demos__seed{seed}.json"
+                shutil.copy(cells / cell, tmp_path / name / "cells" / cell)
+        write_report(tmp_path / name, figures=tmp_path / "figures" / name)
+    assert (tmp_path / "figures" / "three" / "seed_differences.png").stat().st_size > 1000
+    assert (tmp_path / "figures" / "two" / "success_by_task.png").exists()
+    assert not (tmp_path / "figures" / "two" / "seed_differences.png").exists()
+
+
 def _synthetic_cell(task, method, seed, checkpoint_successes, n=100):
     """A cell whose ranked checkpoints succeed on the first k of n episodes each."""
     from lerobot_caat.bench.report import CellResult
@@ -616,7 +637,7 @@ def test_per_seed_difference_is_the_t_interval_over_the_seeds_differences(capsys
     0.2, SD 0.1, t quantile 4.30 at 2 degrees of freedom; the CLI prints that row, and one shared seed raises."""
     from pathlib import Path
 
-    from lerobot_caat.bench.variance import main, per_seed_difference
+    from lerobot_caat.bench.variance import main, per_seed_difference, seed_differences
 
     cells = {
         ("T", 100, "caat_numerical_dtm"): {
@@ -631,6 +652,10 @@ def test_per_seed_difference_is_the_t_interval_over_the_seeds_differences(capsys
     mean, (lo, hi), seeds = per_seed_difference(cells, "T", 100, "caat_numerical_dtm", "concat_dtm")
     half = 4.30 * 0.1 / math.sqrt(3)
     assert seeds == [1000, 1001, 1002]
+    by_seed = seed_differences(cells, "T", 100, "caat_numerical_dtm", "concat_dtm")
+    assert list(by_seed) == seeds and all(
+        abs(by_seed[s] - d) < 1e-12 for s, d in ((1000, 0.1), (1001, 0.2), (1002, 0.3))
+    )
     assert abs(mean - 0.2) < 1e-12 and abs(lo - (0.2 - half)) < 1e-12 and abs(hi - (0.2 + half)) < 1e-12
     with pytest.raises(ValueError, match="share 1 training seed"):
         per_seed_difference(

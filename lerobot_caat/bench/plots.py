@@ -6,7 +6,9 @@
 - ``dtm_ablation.png``: each fusion with and without Dynamic Tactile Masking (Table 3), where both exist;
 - ``touch_use.png``: peak vs required grip force per evaluation episode, one panel per method (lift tasks);
 - ``tactile_ablations.png``: success with real, frozen and shuffled touch for every tactile policy;
-- ``learning_curve.png``: success vs training step per method (cells evaluated at every checkpoint).
+- ``learning_curve.png``: success vs training step per method (cells evaluated at every checkpoint);
+- ``seed_differences.png``: each pair of methods' paired difference on every training seed, with the mean
+  and its t interval over seeds, where two methods share at least ``MIN_SEEDS_FOR_SPREAD`` seeds.
 """
 
 from __future__ import annotations
@@ -14,11 +16,14 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
+from lerobot_caat.bench import variance
 from lerobot_caat.bench.grid import METHODS
 from lerobot_caat.bench.report import curve_points, method_order, pooled_counts, pooled_success
 from lerobot_caat.bench.stats import wilson_interval
 
 DTM_PAIRS = {"concat_dtm": "concat", "gate_dtm": "gate", "caat_numerical_dtm": "caat_numerical"}
+# With fewer shared training seeds a row of dots says nothing the report's per-seed column does not.
+MIN_SEEDS_FOR_SPREAD = 3
 
 
 def _pool(cells) -> tuple[float, float, float]:
@@ -285,4 +290,51 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
             fontsize=8,
         )
         save(fig, "learning_curve.png")
+
+    # Per-seed paired differences: whether a pooled difference is carried by every seed or by a few.
+    seeded = variance.by_seed(cells)
+    rows = []
+    for task, demos in sorted({k[:2] for k in seeded}, key=lambda td: (td[0], -td[1])):
+        ordered = method_order({k[2] for k in seeded if k[:2] == (task, demos)})
+        for i, a in enumerate(ordered):
+            for b in ordered[:i]:
+                diffs = variance.seed_differences(seeded, task, demos, a, b)
+                if len(diffs) >= MIN_SEEDS_FOR_SPREAD:
+                    mean, (lo, hi), _ = variance.per_seed_difference(seeded, task, demos, a, b)
+                    rows.append(
+                        (
+                            f"{METHODS[a][0]}\nminus {METHODS[b][0]}\n{task}, {demos} demos, {len(diffs)} seeds",
+                            diffs,
+                            mean,
+                            lo,
+                            hi,
+                        )
+                    )
+    if rows:
+        fig, ax = plt.subplots(figsize=(7.0, 1.0 + 0.9 * len(rows)))
+        for y, (_, diffs, mean, lo, hi) in enumerate(rows):
+            # Three vertical offsets keep seeds with close differences apart.
+            offsets = [0.15 * ((j % 3) - 1) for j in range(len(diffs))]
+            ax.scatter(
+                [100 * d for d in diffs.values()], [y + o for o in offsets], s=14, color="0.45", zorder=2
+            )
+            ax.errorbar(
+                100 * mean,
+                y,
+                xerr=[[100 * (mean - lo)], [100 * (hi - mean)]],
+                fmt="D",
+                color="black",
+                capsize=4,
+                zorder=3,
+            )
+        ax.axvline(0.0, color="0.6", lw=0.8, ls="--", zorder=1)
+        ax.set_yticks(range(len(rows)), [r[0] for r in rows], fontsize=7)
+        ax.set_ylim(len(rows) - 0.5, -0.5)
+        ax.set_xlabel("success difference (points)")
+        ax.set_title(
+            "Paired difference on each training seed (dots),\n"
+            "mean with its 95% t interval over the seeds (black)",
+            fontsize=9,
+        )
+        save(fig, "seed_differences.png")
     return written

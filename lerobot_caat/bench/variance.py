@@ -183,18 +183,28 @@ def seed_aware_difference(groups, task, demos, a, b, comp):
     return mean, (lo, hi), widen(mean, lo, hi, extra, comp), common, extra
 
 
+def seed_differences(groups, task, demos, a, b) -> dict[int, float]:
+    """Training seed -> a's success minus b's on that seed (a fraction), over the episodes both cells were
+    evaluated on and their ranked checkpoints, for every seed both methods have, in seed order."""
+    ca, cb = groups[(task, demos, a)], groups[(task, demos, b)]
+    return {
+        s: _var_mean_of_differences(cb[s].episode_scores(), ca[s].episode_scores())[0]
+        for s in sorted(set(ca) & set(cb))
+    }
+
+
 def per_seed_difference(groups, task, demos, a, b) -> tuple[float, tuple[float, float], list[int]]:
     """(mean over the shared training seeds of a's success minus b's, its 95% t interval with seeds - 1
     degrees of freedom, the seeds). Each seed's difference is over the episodes both cells were evaluated on
     and their ranked checkpoints, so the interval holds every noise term (episodes, checkpoints, seeds)
     without modelling them, at the price of few degrees of freedom."""
-    ca, cb = groups[(task, demos, a)], groups[(task, demos, b)]
-    common = sorted(set(ca) & set(cb))
+    by_seed_diff = seed_differences(groups, task, demos, a, b)
+    common = list(by_seed_diff)
     if len(common) < 2:
         raise ValueError(
             f"{a} and {b} share {len(common)} training seed(s) on {task} / {demos} demos; a t interval needs 2"
         )
-    diffs = [_var_mean_of_differences(cb[s].episode_scores(), ca[s].episode_scores())[0] for s in common]
+    diffs = list(by_seed_diff.values())
     mean = statistics.mean(diffs)
     half = t95(len(diffs) - 1) * statistics.stdev(diffs) / math.sqrt(len(diffs))
     return mean, (mean - half, mean + half), common
