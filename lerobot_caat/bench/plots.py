@@ -300,7 +300,7 @@ def write_plots(cells, groups, out: Path, ablation_rows) -> list[Path]:
             for b in ordered[:i]:
                 diffs = variance.seed_differences(seeded, task, demos, a, b)
                 if len(diffs) >= MIN_SEEDS_FOR_SPREAD:
-                    mean, (lo, hi), _ = variance.per_seed_difference(seeded, task, demos, a, b)
+                    mean, (lo, hi) = variance.seed_t_interval(list(diffs.values()))
                     rows.append(
                         (
                             f"{METHODS[a][0]}\nminus {METHODS[b][0]}\n{task}, {demos} demos, {len(diffs)} seeds",

@@ -204,10 +204,14 @@ def per_seed_difference(groups, task, demos, a, b) -> tuple[float, tuple[float, 
         raise ValueError(
             f"{a} and {b} share {len(common)} training seed(s) on {task} / {demos} demos; a t interval needs 2"
         )
-    diffs = list(by_seed_diff.values())
+    return *seed_t_interval(list(by_seed_diff.values())), common
+
+
+def seed_t_interval(diffs: list[float]) -> tuple[float, tuple[float, float]]:
+    """(mean of per-seed differences, its 95% t interval with len(diffs) - 1 degrees of freedom)."""
     mean = statistics.mean(diffs)
     half = t95(len(diffs) - 1) * statistics.stdev(diffs) / math.sqrt(len(diffs))
-    return mean, (mean - half, mean + half), common
+    return mean, (mean - half, mean + half)
 
 
 def run_variance(comp: dict[str, float], seeds: int, checkpoints: int) -> float:
