@@ -110,6 +110,13 @@ class GridConfig:
     # grid evaluates saved, and no learning-rate schedule (so its checkpoint S is the run trained to S).
     # E.g. the learning-curve grid that chose the budget trained the same cells to 2400 steps.
     train_runs_from: list[str] = field(default_factory=list)
+    # Names of other grids (same work_dir) whose finished, shorter training run of the same cell id this grid
+    # continues to its own steps instead of training from step 0: the same lerobot-train command except
+    # --steps and --output_dir, and no learning-rate schedule or one that does not depend on the run's
+    # length, so the continued run is the run of this grid's length. Its checkpoints are copied into this
+    # cell's run (the other grid's run is left as it was) and `lerobot-train --resume=true` goes on from the
+    # last one; the cell records the run in `extended_from`. E.g. a curve to 8000 steps from 4000-step runs.
+    extend_runs_from: list[str] = field(default_factory=list)
 
     @classmethod
     def from_json(cls, path: str | Path) -> GridConfig:
@@ -138,7 +145,7 @@ class GridConfig:
                 f"grid.demos={self.demos}: every budget must be in [1, collect.num_episodes="
                 f"{self.collect.num_episodes}] (smaller budgets are subsets of one collection)."
             )
-        for key in ("compare_to", "pool_with", "train_runs_from"):
+        for key in ("compare_to", "pool_with", "train_runs_from", "extend_runs_from"):
             if self.name in getattr(self, key):
                 raise ValueError(f"grid.{key} names this grid itself ({self.name!r}).")
         if not self.train_seeds:

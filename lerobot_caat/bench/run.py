@@ -13,7 +13,9 @@ the tactile ablations on the last checkpoint). Its result is one JSON file,
 recomputed: delete the file to redo a cell. An interrupted training run resumes from its last checkpoint
 (``lerobot-train --resume=true``). A cell whose run another grid already trained further (``train_runs_from``:
 the same command except its length, no learning-rate schedule or one that does not depend on the run's
-length) evaluates that run's checkpoints instead of training again, and a cell that a ``pool_with`` grid
+length) evaluates that run's checkpoints instead of training again; one whose run another grid trained
+less far (``extend_runs_from``, the same conditions) continues that run from its last checkpoint; and a cell
+that a ``pool_with`` grid
 finished with the same settings is done here too (a grid extending earlier seeds lists them all). Cells are
 independent jobs: they run in sequence here by default, or are submitted through submitit
 (``--launcher=slurm``; ``--launcher=debug`` runs them through submitit's in-process executor, which is what
@@ -41,6 +43,8 @@ from lerobot_caat.cli_args import cli_flags
 from lerobot_caat.envs.constants import TACTILE_SENSORS
 
 CELL_FORMAT = 1
+# Written into a cell's training run when it continues another grid's shorter run (`extend_runs_from`).
+EXTENDED_FROM = "extended_from.json"
 
 
 # What the harness itself writes into a checkout (tables, cell JSONs, plots): not a code change.
@@ -328,6 +332,29 @@ class GridRunner:
             return {"grid": name, "train_dir": str(run), "train_command": command}
         return None
 
+    def extendable_run(self, cell: Cell) -> dict | None:
+        """The finished, shorter training run of the same cell in one of ``extend_runs_from``'s grids that this
+        cell's run continues (see the field), as ``{"grid", "train_dir", "train_command", "steps"}``; else None."""
+        own = _without_run_length(self.train_command(cell))
+        for name in self.grid.extend_runs_from:
+            record = Path(self.grid.results_dir) / name / "cells" / f"{cell.cell_id}.json"
+            run = self.work / "train" / name / cell.cell_id
+            last = run / "checkpoints" / "last"
+            config = last / "pretrained_model" / "train_config.json"
+            if not record.exists() or not config.exists():
+                continue
+            command = json.loads(record.read_text())["train_command"]
+            trained = json.loads(config.read_text())
+            if (
+                _without_run_length(command) != own
+                or last.resolve().name != f"{trained['steps']:06d}"  # its own run is not finished
+                or trained["steps"] >= self.grid.steps_for(cell.task)
+                or not schedule_is_length_free(trained.get("scheduler"))
+            ):
+                continue
+            return {"grid": name, "train_dir": str(run), "train_command": command, "steps": trained["steps"]}
+        return None
+
     def run_dir(self, cell: Cell) -> Path:
         """Where the cell's checkpoints are: its own training run or the reused one."""
         reused = self.reusable_run(cell)
@@ -349,9 +376,16 @@ class GridRunner:
         # completely written, so a final checkpoint cut short (a full disk, a kill) is trained again.
         if final.exists() and last.exists() and last.resolve() == final.resolve():
             return 0.0, True
-        if last.exists():  # interrupted: continue from the last checkpoint
+        if not out.exists() and (source := self.extendable_run(cell)):
+            # Continue another grid's shorter run of this cell: a copy of its checkpoints, so that its own
+            # run and cell stay as they were; the record says where the first steps were trained.
+            shutil.copytree(Path(source["train_dir"]) / "checkpoints", out / "checkpoints", symlinks=True)
+            _write_json_atomic(out / EXTENDED_FROM, source)
+        if last.exists():  # interrupted (or extended): continue from the last checkpoint
             config = last / "pretrained_model" / "train_config.json"
-            _run([_bin("lerobot-train"), f"--config_path={config}", "--resume=true"], log)
+            # --steps and --output_dir: an extended run's copied checkpoints still name the shorter run's.
+            resume = [f"--steps={self.grid.steps_for(cell.task)}", f"--output_dir={out}"]
+            _run([_bin("lerobot-train"), f"--config_path={config}", "--resume=true", *resume], log)
             return time.perf_counter() - start, True
         if out.exists():  # started but never checkpointed: start over
             shutil.rmtree(out)
@@ -447,6 +481,8 @@ class GridRunner:
             timings["train_s"], resumed = 0.0, False
         else:
             timings["train_s"], resumed = self.train(cell, log)
+        marker = self.train_dir(cell) / EXTENDED_FROM
+        extended = None if reused or not marker.exists() else json.loads(marker.read_text())
         t0 = time.perf_counter()
         evaluation = self.evaluate(cell, progress=progress)
         timings["eval_s"] = time.perf_counter() - t0
@@ -461,6 +497,7 @@ class GridRunner:
             "config": self.grid.training_signature(cell.task),
             "train_command": self.train_command(cell),
             **({"trained_by": reused} if reused else {}),
+            **({"extended_from": extended} if extended else {}),
             "git_commit": self.commit,
             "machine": machine_description(),
             "started": started,
@@ -557,11 +594,17 @@ def main(argv: list[str] | None = None) -> None:
         for c in cells:
             done = runner.done_path(c)
             reused = None if done else runner.reusable_run(c)
+            extended = None if done or reused else runner.extendable_run(c)
             pooled = done is not None and done != runner.cell_path(c)
             print(
                 ("done  " if done else "todo  ")
                 + c.cell_id
                 + (f"  (evaluates grid {reused['grid']}'s training run)" if reused else "")
+                + (
+                    f"  (continues grid {extended['grid']}'s run from step {extended['steps']})"
+                    if extended
+                    else ""
+                )
                 + (f"  (finished in grid {done.parent.parent.name}, pooled)" if pooled else "")
             )
         print(f"{len(cells) - len(todo)} of {len(cells)} cells done")
