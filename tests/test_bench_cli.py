@@ -250,6 +250,63 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     config.write_text(json.dumps(scheduled))
     assert GridRunner(GridConfig.from_json(short_grid)).reusable_run(cell)["grid"] == "tiny"
 
+    # A longer grid of the same cells continues this grid's finished runs (`extend_runs_from`): their
+    # checkpoints are copied into its own run, which resumes from the last one to its own steps.
+    long = {**json.loads(grid.read_text()), "name": "tiny_long", "steps": 6, "extend_runs_from": ["tiny"]}
+    long_grid = tmp_path / "grid_long.json"
+    long_grid.write_text(json.dumps(long))
+    capsys.readouterr()
+    bench([f"--config={long_grid}", "--dry_run"])
+    assert capsys.readouterr().out.count("(continues grid tiny's run from step 4)") == 2
+    source = tmp_path / "work" / "train" / "tiny" / files[0].stem / "checkpoints"
+    source_weights = (source / "000004" / "pretrained_model" / "model.safetensors").read_bytes()
+    bench([f"--config={long_grid}", "--only", "camera_only"])
+    extended = json.loads((tmp_path / "results" / "tiny_long" / "cells" / files[0].name).read_text())
+    assert extended["extended_from"]["grid"] == "tiny" and extended["extended_from"]["steps"] == 4
+    assert extended["extended_from"]["train_command"] == camera["train_command"]
+    assert extended["train_resumed"] is True and extended["ranked_checkpoints"] == ["6"]
+    assert "--steps=6" in extended["train_command"] and "trained_by" not in extended
+    own = tmp_path / "work" / "train" / "tiny_long" / files[0].stem
+    log = own.with_suffix(".log").read_text()
+    assert f"--resume=true --steps=6 --output_dir={own}" in log and "lerobot-caat-collect --env" not in log
+    assert sorted(p.name for p in (own / "checkpoints").iterdir()) == ["000002", "000004", "000006", "last"]
+    assert (own / "checkpoints" / "last").resolve() == (own / "checkpoints" / "000006").resolve()
+    assert (own / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").read_bytes() == (
+        source_weights
+    )
+    trained = json.loads(
+        (own / "checkpoints" / "000006" / "pretrained_model" / "train_config.json").read_text()
+    )
+    assert trained["steps"] == 6 and Path(trained["output_dir"]) == own
+    # The shorter grid's run is left as it was.
+    assert sorted(p.name for p in source.iterdir()) == ["000002", "000004", "last"]
+    assert (source / "last").resolve() == (source / "000004").resolve()
+    # Not a run to continue: another setting, a run not shorter than the budget, an unfinished run, a
+    # learning-rate schedule that depends on the run's length.
+    for changes in ({"policy_overrides": {**long["policy_overrides"], "optimizer_lr": 3e-4}}, {"steps": 4}):
+        other = tmp_path / "grid_other.json"
+        other.write_text(json.dumps({**long, "name": "tiny_other", **changes}))
+        assert GridRunner(GridConfig.from_json(other)).extendable_run(cell) is None, changes
+    long_runner = GridRunner(GridConfig.from_json(long_grid))
+    assert long_runner.extendable_run(cell)["steps"] == 4
+    (source / "last").unlink()
+    (source / "last").symlink_to("000002")
+    assert long_runner.extendable_run(cell) is None
+    (source / "last").unlink()
+    (source / "last").symlink_to("000004")
+    config = source / "000004" / "pretrained_model" / "train_config.json"
+    unscheduled = config.read_text()
+    config.write_text(
+        json.dumps(
+            {
+                **json.loads(unscheduled),
+                "scheduler": {"type": "cosine_decay_with_warmup", "num_decay_steps": 4},
+            }
+        )
+    )
+    assert long_runner.extendable_run(cell) is None
+    config.write_text(unscheduled)
+
     # A grid that changes one setting is paired against this one (`compare_to`): same cells, same seeds.
     other = json.loads(grid.read_text())
     other.update(name="tiny_zero", compare_to=["tiny"])

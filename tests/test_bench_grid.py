@@ -143,6 +143,7 @@ def test_every_paper_method_is_defined():
             r"task_steps\['LiftBottle-v0'\]=0: expected a positive number",
         ),
         ({"train_runs_from": ["t"]}, r"train_runs_from names this grid itself \('t'\)"),
+        ({"extend_runs_from": ["t"]}, r"extend_runs_from names this grid itself \('t'\)"),
         ({"rank_checkpoints": 3}, r"rank_checkpoints=3: expected 1..2"),
         ({"eval": {"seed_start": 5}}, "eval seeds overlap the demo collection's env seeds"),
         ({"eval": {"ablations": ["blurred"]}}, "unknown ablation 'blurred'"),
