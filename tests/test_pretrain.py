@@ -81,6 +81,23 @@ def test_tactile_data_holds_out_the_last_episodes_and_references_are_first_frame
     assert data.labels.shape == (30, 2) and data.actions.shape[0] == 30
 
 
+def test_evenly_spaced_frames_keep_their_split_episodes_and_references(tactile_dataset):
+    repo_id, root = tactile_dataset
+    data = load_tactile_frames(
+        TactileDatasetsConfig([repo_id], [str(root)], val_fraction=0.34, num_workers=0)
+    )
+    sub = data.evenly_spaced(4)
+    # 20 training frames (episodes 0-1) and 10 held out (episode 2): 4 of each, first and last included.
+    expected = torch.tensor([0, 6, 13, 19, 20, 23, 26, 29])
+    assert torch.equal(sub.frames, data.frames[expected]) and sub.keys == data.keys
+    assert torch.equal(sub.held_out, data.held_out[expected]) and len(sub.split(True)) == 4
+    assert torch.equal(sub.reference_of(torch.arange(8)), data.reference_of(expected))
+    assert len(sub.references) == 3 and sub.episode.tolist() == [0, 0, 1, 1, 2, 2, 2, 2]
+    assert torch.equal(sub.labels, data.labels[expected]) and torch.equal(sub.actions, data.actions[expected])
+    whole = data.evenly_spaced(100)  # smaller splits are kept whole
+    assert torch.equal(whole.frames, data.frames) and torch.equal(whole.episode, data.episode)
+
+
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
@@ -189,6 +206,16 @@ def test_interrupted_pretraining_resumes_to_the_same_weights(tactile_dataset, tm
     full = load_file(str(tmp_path / "full" / "encoder" / "model.safetensors"))
     cut = load_file(str(tmp_path / "cut" / "encoder" / "model.safetensors"))
     assert full.keys() == cut.keys() and all(torch.equal(full[k], cut[k]) for k in full)
+    # A finished run resumed with a cap on its evaluation trains nothing and evaluates on the capped frames.
+    capped = config(tmp_path / "full", resume=True)
+    capped.eval_max_frames = 3
+    metrics = pretrain_tactile(capped)
+    assert metrics["evaluated_frames"] == {"train": 3, "held_out": 3} and metrics["held_out_frames"] == 10
+    again = load_file(str(tmp_path / "full" / "encoder" / "model.safetensors"))
+    assert all(torch.equal(full[k], again[k]) for k in full)
+    with pytest.raises(ValueError, match=r"`eval_max_frames` must be >= 1 \(or None: every frame\), got 0"):
+        capped.eval_max_frames = 0
+        capped.__post_init__()
 
 
 def test_pretrain_detector_cli_and_its_settings_are_checked_by_the_policy(pretrained_detector):

@@ -83,6 +83,27 @@ class TactileFrames:
         """(B,) frame indices -> (B, S, C, H, W) uint8 references."""
         return self.references[self.episode[index]]
 
+    def evenly_spaced(self, max_per_split: int) -> TactileFrames:
+        """At most ``max_per_split`` frames of each split, evenly spaced over it (all of a smaller split), with
+        the references of their episodes only: what an evaluation encodes when every frame costs too much."""
+        picked = []
+        for held_out in (False, True):
+            index = self.split(held_out)
+            if len(index) > max_per_split:
+                index = index[torch.linspace(0, len(index) - 1, max_per_split).round().long()]
+            picked.append(index)
+        index = torch.cat(picked).sort().values
+        episodes, episode = torch.unique(self.episode[index], return_inverse=True)
+        return TactileFrames(
+            frames=self.frames[index],
+            references=self.references[episodes],
+            episode=episode,
+            labels=None if self.labels is None else self.labels[index],
+            actions=None if self.actions is None else self.actions[index],
+            held_out=self.held_out[index],
+            keys=self.keys,
+        )
+
 
 def dataset_tactile_keys(meta, wanted: list[str] | None, where: str, flag: str) -> list[str]:
     """A dataset's tactile keys: ``wanted``, or every visual key whose name contains "tactile".

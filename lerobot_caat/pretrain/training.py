@@ -14,8 +14,12 @@ from tqdm import tqdm
 from lerobot_caat.core.constants import TACTILE_NORMALIZATIONS
 
 STATE_FILE = "training_state.pt"
-# Settings a resumed run may change (the rest must equal the saved run's).
-RESUMABLE_CHANGES = ("resume", "steps", "device", "log_freq", "save_freq", "output_dir")
+# Settings a resumed run may change (the rest must equal the saved run's): how long and where it runs, and
+# what the final evaluation looks at (a finished run resumed with a cap on its evaluation, for instance).
+RESUMABLE_CHANGES = (
+    *("resume", "steps", "device", "log_freq", "save_freq", "output_dir"),
+    *("eval_max_frames", "mask_threshold", "token_grid", "probe_action_index"),
+)
 
 
 def settings_of(config) -> dict:

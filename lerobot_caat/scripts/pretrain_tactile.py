@@ -19,7 +19,8 @@ evaluates on the held-out episodes (the last ``--dataset.val_fraction`` of each 
 ``metrics.json``: masked-patch reconstruction error (against copying the episode's no-contact reference into
 the masked patches), and what the frozen tokens, pooled to ``--token_grid`` as the policy pools them, carry:
 Dynamic Tactile Masking keep ratios off / in contact at ``--mask_threshold`` and linear-probe scores for the
-contact label and (``--probe_action_index``) an action dimension.
+contact label and (``--probe_action_index``) an action dimension. ``--eval_max_frames=N`` evaluates on at
+most N evenly spaced frames of each split instead of every frame (at the paper's scale on a CPU, hours).
 """
 
 import json
@@ -85,9 +86,17 @@ class PretrainTactileConfig:
     mask_threshold: float = 0.8
     token_grid: tuple[int, int] | None = (4, 4)
     probe_action_index: int | None = None
+    # At most this many frames of each split (training episodes for the probes' fit, held-out episodes for
+    # every score), evenly spaced; None: every frame. At the paper's scale (ViT-S/8 on 256x256) encoding a
+    # whole collection takes hours on a CPU.
+    eval_max_frames: int | None = None
 
     def __post_init__(self) -> None:
         check_pretraining_config(self, positive=())
+        if self.eval_max_frames is not None and self.eval_max_frames < 1:
+            raise ValueError(
+                f"`eval_max_frames` must be >= 1 (or None: every frame), got {self.eval_max_frames}."
+            )
         if not 0.0 < self.mask_ratio < 1.0:
             raise ValueError(f"`mask_ratio` must be in (0, 1), got {self.mask_ratio}.")
         if any(s % self.vit.patch_size for s in self.tactile_image_size):
@@ -191,13 +200,16 @@ def pretrain_tactile(cfg: PretrainTactileConfig) -> dict:
     data = load_tactile_frames(cfg.dataset)
     model = train_mae(cfg, data, out)
     folder = model.save_encoder(out / ENCODER_FOLDER, cfg.image_settings(data.frames.shape[2]))
+    evaluated = data if cfg.eval_max_frames is None else data.evenly_spaced(cfg.eval_max_frames)
     metrics = {
         "steps": cfg.steps,
         "train_frames": len(data.split(False)),
         "held_out_frames": len(data.split(True)),
+        # The frames the two reports below are computed on (all of them unless `eval_max_frames` caps it).
+        "evaluated_frames": {"train": len(evaluated.split(False)), "held_out": len(evaluated.split(True))},
         "tactile_keys": data.keys,
-        "reconstruction": reconstruction_report(cfg, model, data),
-        "frozen_tokens": evaluate_encoder(cfg, folder, data),
+        "reconstruction": reconstruction_report(cfg, model, evaluated),
+        "frozen_tokens": evaluate_encoder(cfg, folder, evaluated),
     }
     (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
     print(
