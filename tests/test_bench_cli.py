@@ -214,12 +214,20 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     from lerobot_caat.bench.grid import Cell, GridConfig
     from lerobot_caat.bench.run import GridRunner
 
-    short = {**json.loads(grid.read_text()), "name": "tiny_short", "steps": 2, "train_runs_from": ["tiny"]}
-    short_grid = tmp_path / "grid_short.json"
-    short_grid.write_text(json.dumps(short))
-    capsys.readouterr()
-    bench([f"--config={short_grid}", "--dry_run"])
-    assert capsys.readouterr().out.count("(evaluates grid tiny's training run)") == 2
+    def derived(name: str, **changes) -> tuple[dict, Path]:
+        """Another grid file: this grid with ``changes``."""
+        config = {**json.loads(grid.read_text()), "name": name, **changes}
+        path = tmp_path / f"grid_{name}.json"
+        path.write_text(json.dumps(config))
+        return config, path
+
+    def dry_run(path: Path) -> str:
+        capsys.readouterr()
+        bench([f"--config={path}", "--dry_run"])
+        return capsys.readouterr().out
+
+    short, short_grid = derived("tiny_short", steps=2, train_runs_from=["tiny"])
+    assert dry_run(short_grid).count("(evaluates grid tiny's training run)") == 2
     bench([f"--config={short_grid}", "--only", "camera_only"])
     reused = json.loads((tmp_path / "results" / "tiny_short" / "cells" / files[0].name).read_text())
     assert (
@@ -236,8 +244,7 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     cell = Cell("LiftBottle-v0", "camera_only", 2, 5)
     # Not this cell's run: another setting, a run shorter than the budget, a learning-rate schedule.
     for changes in ({"policy_overrides": {**short["policy_overrides"], "optimizer_lr": 3e-4}}, {"steps": 6}):
-        other = tmp_path / "grid_other.json"
-        other.write_text(json.dumps({**short, "name": "tiny_other", **changes}))
+        _, other = derived("tiny_other", **{"train_runs_from": ["tiny"], "steps": 2, **changes})
         assert GridRunner(GridConfig.from_json(other)).reusable_run(cell) is None, changes
     config = tmp_path / "work" / "train" / "tiny" / files[0].stem / "checkpoints" / "000002"
     config = config / "pretrained_model" / "train_config.json"
@@ -252,12 +259,8 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
 
     # A longer grid of the same cells continues this grid's finished runs (`extend_runs_from`): their
     # checkpoints are copied into its own run, which resumes from the last one to its own steps.
-    long = {**json.loads(grid.read_text()), "name": "tiny_long", "steps": 6, "extend_runs_from": ["tiny"]}
-    long_grid = tmp_path / "grid_long.json"
-    long_grid.write_text(json.dumps(long))
-    capsys.readouterr()
-    bench([f"--config={long_grid}", "--dry_run"])
-    assert capsys.readouterr().out.count("(continues grid tiny's run from step 4)") == 2
+    long, long_grid = derived("tiny_long", steps=6, extend_runs_from=["tiny"])
+    assert dry_run(long_grid).count("(continues grid tiny's run from step 4)") == 2
     source = tmp_path / "work" / "train" / "tiny" / files[0].stem / "checkpoints"
     source_weights = (source / "000004" / "pretrained_model" / "model.safetensors").read_bytes()
     bench([f"--config={long_grid}", "--only", "camera_only"])
@@ -284,8 +287,7 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     # Not a run to continue: another setting, a run not shorter than the budget, an unfinished run, a
     # learning-rate schedule that depends on the run's length.
     for changes in ({"policy_overrides": {**long["policy_overrides"], "optimizer_lr": 3e-4}}, {"steps": 4}):
-        other = tmp_path / "grid_other.json"
-        other.write_text(json.dumps({**long, "name": "tiny_other", **changes}))
+        _, other = derived("tiny_other", **{"extend_runs_from": ["tiny"], "steps": 6, **changes})
         assert GridRunner(GridConfig.from_json(other)).extendable_run(cell) is None, changes
     long_runner = GridRunner(GridConfig.from_json(long_grid))
     assert long_runner.extendable_run(cell)["steps"] == 4
@@ -308,11 +310,8 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     config.write_text(unscheduled)
 
     # A grid that changes one setting is paired against this one (`compare_to`): same cells, same seeds.
-    other = json.loads(grid.read_text())
-    other.update(name="tiny_zero", compare_to=["tiny"])
-    other["policy_overrides"] = {**other["policy_overrides"], "masked_tactile_tokens": "zero"}
-    other_grid = tmp_path / "grid_zero.json"
-    other_grid.write_text(json.dumps(other))
+    zeroed = {**json.loads(grid.read_text())["policy_overrides"], "masked_tactile_tokens": "zero"}
+    _, other_grid = derived("tiny_zero", compare_to=["tiny"], policy_overrides=zeroed)
     other_cells = tmp_path / "results" / "tiny_zero" / "cells"
     other_cells.mkdir(parents=True)
     flipped = json.loads(files[1].read_text())
