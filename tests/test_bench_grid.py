@@ -307,6 +307,14 @@ def test_learning_curve_table_pools_seeds_per_step_with_wilson_intervals(tmp_pat
     assert rows[2] == (
         "| LiftBottle-v0 | 2 | 1, 2 | Concat + DTM: 2: 40.0, 4: 70.0 | 4 (the curve's last step: no plateau shown) |"
     )
+    # Step 4 is within 5 points of the best (85 against 90), but the best is the last step alone: no plateau.
+    rising = [cell(1, {"2": 3, "4": 9, "6": 9}), cell(2, {"2": 5, "4": 8, "6": 9})]
+    assert learning_curve_table(rising)[-1] == (
+        "| LiftBottle-v0 | 2 | 1, 2 | Concat + DTM: 2: 40.0, 4: 85.0, 6: 90.0 | "
+        "4 (best of Concat + DTM at the curve's last step: no plateau shown) |"
+    )
+    level = [cell(1, {"2": 3, "4": 9, "6": 9}), cell(2, {"2": 5, "4": 9, "6": 9})]
+    assert learning_curve_table(level)[-1].endswith("| Concat + DTM: 2: 40.0, 4: 90.0, 6: 90.0 | 4 |")
     # A cell evaluated only at its ranked checkpoints is not a curve.
     assert learning_curve_table([cell(3, {"4": 1})]) == []
 

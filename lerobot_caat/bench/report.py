@@ -197,11 +197,21 @@ def learning_curve_table(cells: list[CellResult]) -> list[str]:
             for m in method_order(methods)
         )
         seeds = sorted({seed for steps in methods.values() for per in steps.values() for seed in per})
-        verdict = (
-            "none"
-            if budget is None
-            else f"{budget}" + (" (the curve's last step: no plateau shown)" if budget == last else "")
-        )
+        # A method still at its best only at the last step has not been shown to plateau, even when an earlier
+        # step is within the tolerance of it.
+        rising = [
+            METHODS[m][0]
+            for m in method_order(methods)
+            if last in scores[m] and all(v < scores[m][last] for s, v in scores[m].items() if s != last)
+        ]
+        if budget is None:
+            verdict = "none"
+        elif budget == last:
+            verdict = f"{budget} (the curve's last step: no plateau shown)"
+        elif rising:
+            verdict = f"{budget} (best of {', '.join(rising)} at the curve's last step: no plateau shown)"
+        else:
+            verdict = f"{budget}"
         lines.append(f"| {task} | {demos} | {', '.join(map(str, seeds))} | {text} | {verdict} |")
     return lines
 
