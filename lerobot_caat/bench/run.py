@@ -15,8 +15,8 @@ recomputed: delete the file to redo a cell. An interrupted training run resumes 
 the same command except its length, no learning-rate schedule or one that does not depend on the run's
 length) evaluates that run's checkpoints instead of training again; one whose run another grid trained
 less far (``extend_runs_from``, the same conditions) continues that run from its last checkpoint; and a cell
-that a ``pool_with`` grid
-finished with the same settings is done here too (a grid extending earlier seeds lists them all). Cells are
+that a ``pool_with`` grid finished with the same settings is done here too (a grid extending earlier seeds
+lists them all). Cells are
 independent jobs: they run in sequence here by default, or are submitted through submitit
 (``--launcher=slurm``; ``--launcher=debug`` runs them through submitit's in-process executor, which is what
 the tests use).
@@ -376,19 +376,22 @@ class GridRunner:
         # completely written, so a final checkpoint cut short (a full disk, a kill) is trained again.
         if final.exists() and last.exists() and last.resolve() == final.resolve():
             return 0.0, True
+        if out.exists() and not last.exists():  # started but never checkpointed: start over
+            shutil.rmtree(out)
         if not out.exists() and (source := self.extendable_run(cell)):
-            # Continue another grid's shorter run of this cell: a copy of its checkpoints, so that its own
-            # run and cell stay as they were; the record says where the first steps were trained.
-            shutil.copytree(Path(source["train_dir"]) / "checkpoints", out / "checkpoints", symlinks=True)
-            _write_json_atomic(out / EXTENDED_FROM, source)
+            # Continue another grid's shorter run of this cell from a copy of its checkpoints (its own run and
+            # cell stay as they were), put in place whole; the record says where the first steps were trained.
+            partial = out.with_name(f"{out.name}.partial")
+            shutil.rmtree(partial, ignore_errors=True)
+            shutil.copytree(Path(source["train_dir"]) / "checkpoints", partial / "checkpoints", symlinks=True)
+            _write_json_atomic(partial / EXTENDED_FROM, source)
+            partial.rename(out)
         if last.exists():  # interrupted (or extended): continue from the last checkpoint
             config = last / "pretrained_model" / "train_config.json"
             # --steps and --output_dir: an extended run's copied checkpoints still name the shorter run's.
             resume = [f"--steps={self.grid.steps_for(cell.task)}", f"--output_dir={out}"]
             _run([_bin("lerobot-train"), f"--config_path={config}", "--resume=true", *resume], log)
             return time.perf_counter() - start, True
-        if out.exists():  # started but never checkpointed: start over
-            shutil.rmtree(out)
         _run(self.train_command(cell), log)
         return time.perf_counter() - start, False
 
