@@ -309,20 +309,26 @@ class GridRunner:
             "--wandb.enable=false",
         ]
 
-    def reusable_run(self, cell: Cell) -> dict | None:
-        """The finished training run of the same cell in one of ``train_runs_from``'s grids that is this
-        cell's run continued (see the field), as ``{"grid", "train_dir", "train_command"}``; else None."""
+    def _same_cell_runs(self, cell: Cell, grids: list[str]):
+        """(grid, run folder, train command) of each of ``grids``' finished cells with this cell's id whose
+        lerobot-train command is this cell's except for its length and output folder."""
         own = _without_run_length(self.train_command(cell))
-        for name in self.grid.train_runs_from:
+        for name in grids:
             record = Path(self.grid.results_dir) / name / "cells" / f"{cell.cell_id}.json"
             if not record.exists():
                 continue
             command = json.loads(record.read_text())["train_command"]
-            run = self.work / "train" / name / cell.cell_id
+            if _without_run_length(command) == own:
+                yield name, self.work / "train" / name / cell.cell_id, command
+
+    def reusable_run(self, cell: Cell) -> dict | None:
+        """The finished training run of the same cell in one of ``train_runs_from``'s grids that is this
+        cell's run continued (see the field), as ``{"grid", "train_dir", "train_command"}``; else None."""
+        for name, run, command in self._same_cell_runs(cell, self.grid.train_runs_from):
             checkpoints = [
                 run / "checkpoints" / f"{s:06d}" / "pretrained_model" for s in self._to_evaluate(cell)
             ]
-            if _without_run_length(command) != own or not all(c.exists() for c in checkpoints):
+            if not all(c.exists() for c in checkpoints):
                 continue
             trained = json.loads((checkpoints[-1] / "train_config.json").read_text())
             if trained["steps"] < self.grid.steps_for(cell.task) or not schedule_is_length_free(
@@ -335,19 +341,14 @@ class GridRunner:
     def extendable_run(self, cell: Cell) -> dict | None:
         """The finished, shorter training run of the same cell in one of ``extend_runs_from``'s grids that this
         cell's run continues (see the field), as ``{"grid", "train_dir", "train_command", "steps"}``; else None."""
-        own = _without_run_length(self.train_command(cell))
-        for name in self.grid.extend_runs_from:
-            record = Path(self.grid.results_dir) / name / "cells" / f"{cell.cell_id}.json"
-            run = self.work / "train" / name / cell.cell_id
+        for name, run, command in self._same_cell_runs(cell, self.grid.extend_runs_from):
             last = run / "checkpoints" / "last"
             config = last / "pretrained_model" / "train_config.json"
-            if not record.exists() or not config.exists():
+            if not config.exists():
                 continue
-            command = json.loads(record.read_text())["train_command"]
             trained = json.loads(config.read_text())
             if (
-                _without_run_length(command) != own
-                or last.resolve().name != f"{trained['steps']:06d}"  # its own run is not finished
+                last.resolve().name != f"{trained['steps']:06d}"  # its own run is not finished
                 or trained["steps"] >= self.grid.steps_for(cell.task)
                 or not schedule_is_length_free(trained.get("scheduler"))
             ):
