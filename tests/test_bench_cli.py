@@ -169,9 +169,11 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     # One collector run for the task: the other cell finds the finished collection in-process.
     logs = [(tmp_path / "work" / "train" / "tiny" / f"{f.stem}.log").read_text() for f in files]
     assert sum("lerobot-caat-collect --env.task" in log for log in logs) == 1
-    collection = json.loads((results / "collections" / "LiftBottle-v0_3ep_seed0.json").read_text())
+    collection = json.loads(
+        (results / "collections" / "LiftBottle-v0_cam32x32_tac16x16_3ep_seed0.json").read_text()
+    )
     assert collection["episodes"] == 3 and collection["seconds"] > 0
-    assert "training samples/s" in md and "LiftBottle-v0_3ep_seed0" in md
+    assert "training samples/s" in md and "LiftBottle-v0_cam32x32_tac16x16_3ep_seed0" in md
     assert (results / "results.csv").read_text().startswith("task,demos,method,seeds,episodes,success")
     figures = tmp_path / "figures" / "tiny"
     for name in ("success_by_task.png", "touch_use.png", "tactile_ablations.png"):
@@ -281,6 +283,12 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
         (own / "checkpoints" / "000006" / "pretrained_model" / "train_config.json").read_text()
     )
     assert trained["steps"] == 6 and Path(trained["output_dir"]) == own
+    # Trained but not yet evaluated, the dry run names the run's own step and where it came from.
+    cell_json = tmp_path / "results" / "tiny_long" / "cells" / files[0].name
+    aside = cell_json.with_suffix(".aside")
+    cell_json.rename(aside)
+    assert "(its run is at step 6, continued from grid tiny's step 4)" in dry_run(long_grid)
+    aside.rename(cell_json)
     # The shorter grid's run is left as it was.
     assert sorted(p.name for p in source.iterdir()) == ["000002", "000004", "last"]
     assert (source / "last").resolve() == (source / "000004").resolve()

@@ -200,6 +200,21 @@ def test_a_taxel_form_grid_has_its_own_dataset_and_npy_references(tmp_path):
     assert f"--policy.reference_images={json.dumps(refs, separators=(',', ':'))}" in command
 
 
+def test_each_collected_setting_has_its_own_dataset_folder(tmp_path):
+    from lerobot_caat.bench.run import GridRunner, collection_form
+
+    assert collection_form({}) == ""
+    assert collection_form({"observation_height": 96, "render_tactile": False}) == ""  # defaults, render only
+    assert collection_form({"observation_height": 48, "observation_width": 48}) == "_cam48x48"
+    assert collection_form({"observation_width": 64}) == "_cam96x64"
+    assert (
+        collection_form({"tactile_noise_std": 0.0, "tactile_format": "taxels", "tactile_height": 32})
+        == "_taxels_tac32x64_tactile_noise_std-0.0"
+    )
+    grid = GridConfig.from_json(_grid(tmp_path, env={"observation_height": 48, "observation_width": 48}))
+    assert GridRunner(grid).dataset_root("LiftBottle-v0").name == "LiftBottle-v0_cam48x48_10ep_seed0"
+
+
 def test_cli_flags_are_what_draccus_reads():
     from lerobot_caat.cli_args import cli_flags
 

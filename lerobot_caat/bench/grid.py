@@ -80,7 +80,9 @@ class GridConfig:
     demos: list[int]  # demo budgets (episodes of the task's collection, first N)
     train_seeds: list[int]  # lerobot-train --seed values (torch init and data order)
     policy_overrides: dict[str, object] = field(default_factory=dict)  # --policy.* for every method
-    env: dict[str, object] = field(default_factory=dict)  # caat_tactile env options (collection and eval)
+    # caat_tactile env options (collection and eval); other values than the defaults collect into a dataset
+    # folder of their own (``LiftBottle-v0_cam48x48_150ep_seed0``: ``run.collection_form``).
+    env: dict[str, object] = field(default_factory=dict)
     steps: int = 1200
     # Steps for a task whose budget comes from its own learning curve (e.g. {"InsertTube-v0": 1800}); every
     # other task trains `steps`. A task's cells carry its own steps in their settings signature.

@@ -153,6 +153,33 @@ def check_free_space(folder: Path, min_free_gb: float) -> None:
         )
 
 
+def collection_form(env: dict[str, object]) -> str:
+    """The dataset-name suffix of the grid.env options that change what is collected ('' for the defaults).
+
+    Another camera size, tactile form or sensor setting is another dataset (the collector refuses to mix
+    settings at one root), so each gets its own folder: ``_taxels``, ``_cam48x48``, ``_tac32x32``, and
+    ``_<option>-<value>`` for any other option that differs from its default. Options that change only
+    ``render()`` (eval videos) are left out, as the collector leaves them out of its record.
+    """
+    from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
+
+    defaults = {k: f.default for k, f in CaatTactileEnvConfig.__dataclass_fields__.items()}
+    changed = {k: v for k, v in env.items() if k != "render_tactile" and v != defaults.get(k)}
+    parts = []
+    if "tactile_format" in changed:
+        parts.append(str(changed.pop("tactile_format")))
+    for prefix, (h, w) in {
+        "cam": ("observation_height", "observation_width"),
+        "tac": ("tactile_height", "tactile_width"),
+    }.items():
+        if h in changed or w in changed:
+            changed.pop(h, None)
+            changed.pop(w, None)
+            parts.append(f"{prefix}{env.get(h, defaults[h])}x{env.get(w, defaults[w])}")
+    parts += [f"{k}-{changed[k]}" for k in sorted(changed)]
+    return "".join(f"_{p}" for p in parts)
+
+
 class GridRunner:
     def __init__(self, grid: GridConfig, min_free_gb: float = 0.0):
         self.grid = grid
@@ -199,13 +226,7 @@ class GridRunner:
 
     def _dataset_name(self, task: str) -> str:
         c = self.grid.collect
-        # The taxel form is another dataset (the collector refuses to mix forms in one).
-        form = (
-            ""
-            if self.grid.env.get("tactile_format", "rgb") == "rgb"
-            else f"_{self.grid.env['tactile_format']}"
-        )
-        return f"{task}{form}_{c.num_episodes}ep_seed{c.seed}"
+        return f"{task}{collection_form(self.grid.env)}_{c.num_episodes}ep_seed{c.seed}"
 
     def dataset_root(self, task: str) -> Path:
         return self.work / "data" / self._dataset_name(task)
@@ -356,6 +377,16 @@ class GridRunner:
             return {"grid": name, "train_dir": str(run), "train_command": command, "steps": trained["steps"]}
         return None
 
+    def own_run_step(self, cell: Cell) -> int | None:
+        """The step of the last checkpoint of the cell's own training run (None before its first one)."""
+        last = self.train_dir(cell) / "checkpoints" / "last"
+        return int(last.resolve().name) if last.exists() else None
+
+    def extended_from(self, cell: Cell) -> dict | None:
+        """The run the cell's own run continues (``extendable_run``'s record when it was copied), else None."""
+        marker = self.train_dir(cell) / EXTENDED_FROM
+        return json.loads(marker.read_text()) if marker.exists() else None
+
     def run_dir(self, cell: Cell) -> Path:
         """Where the cell's checkpoints are: its own training run or the reused one."""
         reused = self.reusable_run(cell)
@@ -485,8 +516,7 @@ class GridRunner:
             timings["train_s"], resumed = 0.0, False
         else:
             timings["train_s"], resumed = self.train(cell, log)
-        marker = self.train_dir(cell) / EXTENDED_FROM
-        extended = None if reused or not marker.exists() else json.loads(marker.read_text())
+        extended = None if reused else self.extended_from(cell)
         t0 = time.perf_counter()
         evaluation = self.evaluate(cell, progress=progress)
         timings["eval_s"] = time.perf_counter() - t0
@@ -598,12 +628,17 @@ def main(argv: list[str] | None = None) -> None:
         for c in cells:
             done = runner.done_path(c)
             reused = None if done else runner.reusable_run(c)
-            extended = None if done or reused else runner.extendable_run(c)
+            at = None if done or reused else runner.own_run_step(c)
+            source = runner.extended_from(c) if at else None
+            extended = None if done or reused or at else runner.extendable_run(c)
             pooled = done is not None and done != runner.cell_path(c)
             print(
                 ("done  " if done else "todo  ")
                 + c.cell_id
                 + (f"  (evaluates grid {reused['grid']}'s training run)" if reused else "")
+                + (f"  (its run is at step {at}" if at else "")
+                + (f", continued from grid {source['grid']}'s step {source['steps']}" if source else "")
+                + (")" if at else "")
                 + (
                     f"  (continues grid {extended['grid']}'s run from step {extended['steps']})"
                     if extended
