@@ -864,6 +864,28 @@ def test_report_names_each_machine_and_warns_when_cells_come_from_several(tmp_pa
     path.write_text(json.dumps(cell))
     two = write_report(tmp_path)
     assert "machine AMD EPYC x2, x86_64 x2." in two and "Cells from more than one machine" in two
+    # One model name, two generations (a hypervisor's bare "AMD EPYC"): still two machines.
+    cell["machine"]["cpu_generation"] = "family 26 model 2"
+    path.write_text(json.dumps(cell))
+    for other in sorted((tmp_path / "cells").glob("*.json"))[1:]:
+        data = json.loads(other.read_text())
+        data["machine"]["cpu_model"] = "AMD EPYC"
+        other.write_text(json.dumps(data))
+    three = write_report(tmp_path)
+    assert "machine AMD EPYC (family 26 model 2) x2, AMD EPYC x2." in three
+    assert "Cells from more than one machine" in three
+
+
+def test_cpu_generation_reads_family_and_model_from_cpuinfo():
+    """The "model" line, not "model name", and None where the fields are missing (not Linux, some ARM)."""
+    from lerobot_caat.bench.run import cpu_generation
+
+    cpuinfo = (
+        "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n"
+    )
+    assert cpu_generation(cpuinfo) == "family 26 model 2"
+    assert cpu_generation("processor\t: 0\nmodel name\t: AMD EPYC\n") is None
+    assert cpu_generation("") is None
 
 
 def test_length_free_schedules_give_the_same_rates_however_long_the_run():

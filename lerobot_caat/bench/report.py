@@ -70,10 +70,12 @@ def load_cells(results: Path) -> list[CellResult]:
 
 
 def machine_label(machine: dict) -> str:
-    """E.g. ``"AMD EPYC x2"``; cells written before the CPU model was recorded show the platform's
-    processor field (``"x86_64 x2"``)."""
+    """E.g. ``"AMD EPYC (family 26 model 2) x2"``; cells written before the CPU generation was recorded show
+    the model name alone (``"AMD EPYC x2"``), and those before the model name the platform's processor field
+    (``"x86_64 x2"``)."""
     cuda = f" + {machine['cuda']}" if machine.get("cuda") else ""
-    return f"{machine.get('cpu_model') or machine['processor']} x{machine['cpu_count']}{cuda}"
+    generation = f" ({machine['cpu_generation']})" if machine.get("cpu_generation") else ""
+    return f"{machine.get('cpu_model') or machine['processor']}{generation} x{machine['cpu_count']}{cuda}"
 
 
 def _pct(x: float) -> str:

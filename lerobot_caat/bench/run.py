@@ -77,16 +77,34 @@ def _git_commit(cwd: Path = Path(__file__).parent) -> str:
         return "unknown"
 
 
+def _cpuinfo_field(name: str, cpuinfo: str) -> str | None:
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == name:
+            return value.strip()
+    return None
+
+
+def _read_cpuinfo() -> str:
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
 def cpu_model() -> str:
     """The CPU's model name (Linux: /proc/cpuinfo), else what ``platform`` knows. MuJoCo's floating point
     follows the CPU, so the same seeded rollout can differ by a step between machines: a grid records it."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    return _cpuinfo_field("model name", _read_cpuinfo()) or platform.processor() or platform.machine()
+
+
+def cpu_generation(cpuinfo: str | None = None) -> str | None:
+    """E.g. ``"family 26 model 2"``: what tells two CPUs of one model name apart. Hypervisors may report a bare
+    "AMD EPYC" for several generations whose arithmetic differs (measured: a seeded collection of 7391 frames
+    on family 26, 7400 on the earlier EPYC VMs). None where /proc/cpuinfo does not say."""
+    cpuinfo = _read_cpuinfo() if cpuinfo is None else cpuinfo
+    family, model = _cpuinfo_field("cpu family", cpuinfo), _cpuinfo_field("model", cpuinfo)
+    return f"family {family} model {model}" if family and model else None
 
 
 def _version(package: str) -> str | None:
@@ -105,6 +123,7 @@ def machine_description() -> dict:
         "hostname": platform.node(),
         "processor": platform.processor() or platform.machine(),
         "cpu_model": cpu_model(),
+        "cpu_generation": cpu_generation(),
         "mujoco": _version("mujoco"),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
