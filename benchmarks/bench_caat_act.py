@@ -28,7 +28,7 @@ from lerobot.policies.act.modeling_act import ACTPolicy
 from timing import run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
-from lerobot_caat.bench.run import cpu_model
+from lerobot_caat.bench.run import cpu_label
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig
@@ -186,7 +186,7 @@ def main():
     med = {n: {k: statistics.median(v) * 1000 for k, v in d.items()} for n, d in results.items()}
     base = med["caat_act concat"]
     print(
-        f"\n{date.today()} | {cpu_model()} | torch {torch.__version__} | "
+        f"\n{date.today()} | {cpu_label()} | torch {torch.__version__} | "
         f"device {args.device} | threads {torch.get_num_threads()} | batch {args.batch} | "
         f"{'paper' if args.paper else 'cpu'} config | {args.rounds} rounds\n"
     )

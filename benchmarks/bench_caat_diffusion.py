@@ -40,7 +40,7 @@ from lerobot.utils.constants import ACTION  # noqa: E402
 from timing import run_interleaved  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401
-from lerobot_caat.bench.run import cpu_model  # noqa: E402
+from lerobot_caat.bench.run import cpu_label  # noqa: E402
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import CAATDiffusionPolicy  # noqa: E402
@@ -289,7 +289,7 @@ def main() -> None:
     # DDIM-10 speed-up (F + 100 s) / (F + 10 s) reaches 8x only when F <= 2 s.
     step_ms = (median["chunk caat DDPM-100"] - median["chunk caat DDIM-10"]) / 90
     fixed_ms = median["chunk caat DDIM-10"] - 10 * step_ms
-    machine = f"{platform.node()} {cpu_model()}, torch {torch.__version__}"
+    machine = f"{platform.node()} {cpu_label()}, torch {torch.__version__}"
     if device.type == "cuda":
         machine += f", {torch.cuda.get_device_name(device)}"
     print(f"# caat_diffusion benchmark ({machine}; device {device}, {args.threads} thread(s))")

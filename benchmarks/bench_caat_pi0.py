@@ -34,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-from lerobot_caat.bench.run import cpu_model
+from lerobot_caat.bench.run import cpu_label
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the tests' tiny sizes, not a copy
 from caat_pi0_test_utils import TINY_CAAT_FIELDS, TINY_PI0_FIELDS  # noqa: E402
@@ -247,7 +247,7 @@ def main() -> None:
     params = {
         n: sum(p.numel() for p in p_.parameters()) for n, p_ in policies.items() if n != "caat_pi0 concat"
     }
-    machine = torch.cuda.get_device_name() if args.device.startswith("cuda") else cpu_model()
+    machine = torch.cuda.get_device_name() if args.device.startswith("cuda") else cpu_label()
     print(
         f"\n{date.today()} | {'pi0 size' if args.full else 'tiny'} | device {args.device} ({machine}, "
         f"{torch.get_num_threads()} threads) | batch {args.batch} | torch {torch.__version__} | {args.rounds} rounds"

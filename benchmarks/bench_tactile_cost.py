@@ -38,7 +38,7 @@ from policy_setup import argument_parser, build, policy_fields
 from timing import paired_ratio, run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
-from lerobot_caat.bench.run import cpu_model
+from lerobot_caat.bench.run import cpu_label
 from lerobot_caat.core import token_packing
 from lerobot_caat.core.tactile_tokenizer import CAATModule
 
@@ -187,7 +187,7 @@ def main() -> None:
         commit = "?"
     stamp = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(
-        f"\n{stamp} | {cpu_model()} | torch {torch.__version__} | "
+        f"\n{stamp} | {cpu_label()} | torch {torch.__version__} | "
         f"threads {torch.get_num_threads()} | device {args.device} | commit {commit} | {args.config} "
         f"{' '.join(args.set)} | batch {args.batch} | {args.rounds} rounds | "
         f"caat train keep ratio {statistics.mean(keep_ratios) if keep_ratios else float('nan'):.3f}\n"
@@ -219,6 +219,22 @@ def main() -> None:
             "{:.3f} [{:.3f}, {:.3f}]".format(*paired[name][part]) for part in ("train", "chunk")
         )
         print(f"| {name} | {cells} |")
+    # The fusion target (CAAT within 5% of concat) is a ratio of two tactile variants: paired the same way.
+    print(f"\nPer round, paired against {base} in the same round: median [95% interval]")
+    print(f"| variant | train step vs {base} | chunk B=1 vs {base} |")
+    print("|---|---:|---:|")
+    paired_base = {}
+    for name in variants_of:
+        if name in ("camera only", base):
+            continue
+        paired_base[name] = {
+            part: paired_ratio(samples[f"{name} | {part}"], samples[f"{base} | {part}"])
+            for part in ("train", "chunk")
+        }
+        cells = " | ".join(
+            "{:.3f} [{:.3f}, {:.3f}]".format(*paired_base[name][part]) for part in ("train", "chunk")
+        )
+        print(f"| {name} | {cells} |")
     print(
         f"\npreprocessor per training batch: camera only {med['camera only | preprocess']:.1f} ms, "
         f"tactile {med['tactile | preprocess']:.1f} ms"
@@ -232,6 +248,8 @@ def main() -> None:
                     "args": vars(args),
                     "median_ms": med,
                     "paired_vs_camera": paired,
+                    "base": base,
+                    "paired_vs_base": paired_base,
                     "samples_s": samples,
                 },
                 indent=1,

@@ -25,7 +25,7 @@ import torch
 import torchvision
 from torch import nn
 
-from lerobot_caat.bench.run import cpu_model
+from lerobot_caat.bench.run import cpu_label
 from lerobot_caat.core.contact_detector import ContactDetector
 from lerobot_caat.core.tactile_encoder import PatchTactileEncoder, patch_linear
 
@@ -64,7 +64,7 @@ def main() -> None:
     image = torch.rand(1, 3, *args.camera)
 
     print(
-        f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC} | {cpu_model()} | torch "
+        f"{datetime.now(UTC):%Y-%m-%d %H:%M UTC} | {cpu_label()} | torch "
         f"{torch.__version__} | threads {torch.get_num_threads()} | {args.config}: tactile {size}, patch "
         f"{patch}, encoder dim {dim}, {args.sensors} sensors\n"
     )

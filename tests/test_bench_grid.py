@@ -888,6 +888,14 @@ def test_cpu_generation_reads_family_and_model_from_cpuinfo():
     assert cpu_generation("") is None
 
 
+def test_cpu_label_names_the_generation_where_cpuinfo_has_it():
+    from lerobot_caat.bench.run import cpu_label
+
+    cpuinfo = "cpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\n"
+    assert cpu_label(cpuinfo) == "AMD EPYC (family 25 model 1)"
+    assert cpu_label("model name\t: Intel Xeon\n") == "Intel Xeon"
+
+
 def test_length_free_schedules_give_the_same_rates_however_long_the_run():
     """`train_runs_from` reuses a longer run's checkpoint only under a schedule whose rates do not depend on
     the run's length: checked against LeRobot's own scheduler build, and a cosine schedule is refused."""

@@ -92,10 +92,11 @@ def _read_cpuinfo() -> str:
         return ""
 
 
-def cpu_model() -> str:
+def cpu_model(cpuinfo: str | None = None) -> str:
     """The CPU's model name (Linux: /proc/cpuinfo), else what ``platform`` knows. MuJoCo's floating point
     follows the CPU, so the same seeded rollout can differ by a step between machines: a grid records it."""
-    return _cpuinfo_field("model name", _read_cpuinfo()) or platform.processor() or platform.machine()
+    cpuinfo = _read_cpuinfo() if cpuinfo is None else cpuinfo
+    return _cpuinfo_field("model name", cpuinfo) or platform.processor() or platform.machine()
 
 
 def cpu_generation(cpuinfo: str | None = None) -> str | None:
@@ -105,6 +106,14 @@ def cpu_generation(cpuinfo: str | None = None) -> str | None:
     cpuinfo = _read_cpuinfo() if cpuinfo is None else cpuinfo
     family, model = _cpuinfo_field("cpu family", cpuinfo), _cpuinfo_field("model", cpuinfo)
     return f"family {family} model {model}" if family and model else None
+
+
+def cpu_label(cpuinfo: str | None = None) -> str:
+    """E.g. ``"AMD EPYC (family 26 model 2)"``: the CPU as the timing scripts' headers name it, so that a
+    table from one of two same-named generations says which."""
+    cpuinfo = _read_cpuinfo() if cpuinfo is None else cpuinfo
+    name, generation = cpu_model(cpuinfo), cpu_generation(cpuinfo)
+    return f"{name} ({generation})" if generation else name
 
 
 def _version(package: str) -> str | None:
