@@ -4,6 +4,9 @@ Importing this package registers, with LeRobot:
 - policy types ``caat_act``, ``caat_diffusion`` and ``caat_pi0`` (the latter with the ``pi`` extra);
 - the processor step ``caat_tactile_processor``;
 - the env type ``caat_tactile`` (MuJoCo tactile tasks; needs the ``sim`` extra to run).
+On LeRobot 0.6.x it also backports LeRobot 0.7's column-pruned delta queries to ``DatasetReader``, which
+stop each sample's action chunk from decoding every camera image of the chunk's rows
+(``lerobot_caat.datasets.delta_queries``; identical outputs; ``LEROBOT_CAAT_DELTA_QUERY_BACKPORT=0`` turns it off).
 LeRobot's CLIs import it automatically through the ``lerobot_policy_caat`` distribution.
 """
 
@@ -11,6 +14,7 @@ from lerobot_caat import (
     envs,  # noqa: F401  (registers the caat_tactile env type; MuJoCo loads lazily)
     processor,  # noqa: F401  (registers caat_tactile_processor)
 )
+from lerobot_caat.datasets import delta_queries
 from lerobot_caat.policies.caat_act import CAATACTConfig
 from lerobot_caat.policies.caat_diffusion import CAATDiffusionConfig
 
@@ -20,6 +24,8 @@ except ImportError as _err:
     import logging
 
     logging.getLogger(__name__).debug("caat_pi0 is not available (install the `pi` extra): %s", _err)
+
+delta_queries.install()
 
 __version__ = "0.1.0"
 

@@ -19,6 +19,11 @@ PINNED_LEROBOT = "0.6.1"
 
 # (upstream module, qualified name) -> (sha256 prefix of its source, our copy or copies, what they change)
 UPSTREAM_COPIES = {
+    ("lerobot.datasets.dataset_reader", "DatasetReader._query_hf_dataset"): (
+        "336ace4535aca2dd",
+        "lerobot_caat.datasets.delta_queries.query_hf_dataset",
+        "each key read through a cached single-column view (LeRobot 0.7's fix, huggingface/lerobot#4314)",
+    ),
     ("lerobot.policies.act.modeling_act", "ACTDecoderLayer.forward"): (
         "9ac32a4176e726f4",
         "lerobot_caat.policies.caat_act.modeling_caat_act.CAATACTDecoderLayer.forward",
