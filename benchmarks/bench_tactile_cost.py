@@ -28,6 +28,7 @@ import functools
 import json
 import statistics
 import subprocess
+from collections.abc import Iterable
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -77,6 +78,26 @@ def episode_frames(ds_plain: LeRobotDataset, episode: int, count: int) -> list[d
             }
         )
     return frames
+
+
+def print_paired(samples: dict[str, list[float]], variants: Iterable[str], against: str, label: str) -> dict:
+    """Each variant's per-round time over ``against``'s in the same round (train step and chunk), as a
+    Markdown table; returns {variant: {part: (median, low, high)}}."""
+    print(f"| variant | train step vs {label} | chunk B=1 vs {label} |")
+    print("|---|---:|---:|")
+    paired = {}
+    for name in variants:
+        if name in ("camera only", against):
+            continue
+        paired[name] = {
+            part: paired_ratio(samples[f"{name} | {part}"], samples[f"{against} | {part}"])
+            for part in ("train", "chunk")
+        }
+        cells = " | ".join(
+            "{:.3f} [{:.3f}, {:.3f}]".format(*paired[name][part]) for part in ("train", "chunk")
+        )
+        print(f"| {name} | {cells} |")
+    return paired
 
 
 def main() -> None:
@@ -205,36 +226,10 @@ def main() -> None:
     print(
         "\nPer round, paired (each variant's time over camera-only's in the same round): median [95% interval]"
     )
-    print("| variant | train step vs camera | chunk B=1 vs camera |")
-    print("|---|---:|---:|")
-    paired = {}
-    for name in variants_of:
-        if name == "camera only":
-            continue
-        paired[name] = {
-            part: paired_ratio(samples[f"{name} | {part}"], samples[f"camera only | {part}"])
-            for part in ("train", "chunk")
-        }
-        cells = " | ".join(
-            "{:.3f} [{:.3f}, {:.3f}]".format(*paired[name][part]) for part in ("train", "chunk")
-        )
-        print(f"| {name} | {cells} |")
+    paired = print_paired(samples, variants_of, "camera only", "camera")
     # The fusion target (CAAT within 5% of concat) is a ratio of two tactile variants: paired the same way.
     print(f"\nPer round, paired against {base} in the same round: median [95% interval]")
-    print(f"| variant | train step vs {base} | chunk B=1 vs {base} |")
-    print("|---|---:|---:|")
-    paired_base = {}
-    for name in variants_of:
-        if name in ("camera only", base):
-            continue
-        paired_base[name] = {
-            part: paired_ratio(samples[f"{name} | {part}"], samples[f"{base} | {part}"])
-            for part in ("train", "chunk")
-        }
-        cells = " | ".join(
-            "{:.3f} [{:.3f}, {:.3f}]".format(*paired_base[name][part]) for part in ("train", "chunk")
-        )
-        print(f"| {name} | {cells} |")
+    paired_base = print_paired(samples, variants_of, base, base)
     print(
         f"\npreprocessor per training batch: camera only {med['camera only | preprocess']:.1f} ms, "
         f"tactile {med['tactile | preprocess']:.1f} ms"
