@@ -16,7 +16,9 @@ e.g. on a GPU, not measured here (docs/benchmarks.md, "Data loading"). Outputs a
 :func:`install` replaces ``DatasetReader._query_hf_dataset`` with :func:`query_hf_dataset` when the
 installed LeRobot lacks the fix (no ``DatasetReader._column_view``); importing ``lerobot_caat`` calls it,
 so ``lerobot-train`` and ``lerobot-eval`` get it through the plugin. ``LEROBOT_CAAT_DELTA_QUERY_BACKPORT=0``
-leaves LeRobot's method alone.
+leaves LeRobot's method alone. DataLoader workers forked from such a process (Linux's default start method)
+inherit it; a worker started by ``spawn`` or ``forkserver`` that does not import the plugin runs LeRobot's
+own query, which is slower and returns the same samples.
 """
 
 from __future__ import annotations
