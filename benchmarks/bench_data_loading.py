@@ -25,11 +25,11 @@ def measure(root: str, chunk: int, batch: int, batches: int, workers: int) -> di
     """Samples/s of the loader and PNG decodes per sample (in this process, workers=0) for one setting."""
     import torch
     from datasets.features import image as hf_image
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
     import lerobot_caat  # noqa: F401  (installs the backport unless LEROBOT_CAAT_DELTA_QUERY_BACKPORT=0)
 
-    fps = LeRobotDataset("local/bench", root=root).fps
+    fps = LeRobotDatasetMetadata("local/bench", root=root).fps
     ds = LeRobotDataset(
         "local/bench", root=root, delta_timestamps={"action": [i / fps for i in range(chunk)]}
     )

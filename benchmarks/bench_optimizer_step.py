@@ -3,10 +3,10 @@
 LeRobot 0.6.1's ``AdamWConfig.build`` calls ``torch.optim.AdamW(params, lr, betas, eps, weight_decay)``; on
 CPU tensors torch then picks the single-tensor loop (its foreach default is for CUDA). ``fused=True`` has a
 CPU kernel since torch 2.4. This times the three on the policy a config builds (random gradients, the
-implementations alternating, medians after 5 warm-up steps).
+implementations alternating, medians over ``--steps`` steps after ``--warmup`` untimed ones).
 
     python benchmarks/bench_optimizer_step.py --dataset-root outputs/bench/data/LiftBottle-v0_150ep_seed0 \\
-        [--config configs/caat_act_bench_cpu.json] [--steps 25] [--repeats 2]
+        [--config configs/caat_act_bench_cpu.json] [--steps 20] [--warmup 5] [--repeats 2]
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ IMPLEMENTATIONS = {
 
 def main() -> None:
     ap = argument_parser(__doc__)
-    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--steps", type=int, default=20, help="timed steps per implementation and repeat")
+    ap.set_defaults(warmup=5)
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args()
     meta = LeRobotDatasetMetadata("local/bench", root=args.dataset_root)
@@ -43,11 +44,11 @@ def main() -> None:
         for name, kwargs in IMPLEMENTATIONS.items():
             optimizer = torch.optim.AdamW(params, lr=1e-5, **kwargs)
             steps = []
-            for _ in range(args.steps):
+            for _ in range(args.warmup + args.steps):
                 start = time.perf_counter()
                 optimizer.step()
                 steps.append(time.perf_counter() - start)
-            times[name].append(1000 * statistics.median(steps[5:]))
+            times[name].append(1000 * statistics.median(steps[args.warmup :]))
     print(
         f"# AdamW step, {cpu_label()}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
         f"{args.config}: {len(params)} tensors, {sum(p.numel() for p in params) / 1e6:.1f} M parameters"

@@ -12,7 +12,7 @@ import pytest
 import torch
 from datasets.features import image as hf_image
 from lerobot.datasets.dataset_reader import DatasetReader
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
 import lerobot_caat  # noqa: F401  (installs the backport)
 from lerobot_caat.datasets import delta_queries
@@ -22,7 +22,7 @@ CHUNK = 5
 
 def _dataset(tactile_dataset, episodes: list[int] | None = None) -> LeRobotDataset:
     repo_id, root = tactile_dataset
-    fps = LeRobotDataset(repo_id, root=root).fps
+    fps = LeRobotDatasetMetadata(repo_id, root=root).fps
     return LeRobotDataset(
         repo_id, root=root, episodes=episodes, delta_timestamps={"action": [i / fps for i in range(CHUNK)]}
     )
