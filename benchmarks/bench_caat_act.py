@@ -28,7 +28,7 @@ from lerobot.policies.act.modeling_act import ACTPolicy
 from timing import run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
-from lerobot_caat.bench.run import cpu_label
+from harness.run import cpu_label
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
 from lerobot_caat.core.masking import dynamic_tactile_mask
 from lerobot_caat.policies.caat_act.configuration_caat_act import CAATACTConfig

@@ -40,7 +40,7 @@ from lerobot.utils.constants import ACTION  # noqa: E402
 from timing import run_interleaved  # noqa: E402
 
 import lerobot_caat  # noqa: E402, F401
-from lerobot_caat.bench.run import cpu_label  # noqa: E402
+from harness.run import cpu_label  # noqa: E402
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY
 from lerobot_caat.policies.caat_diffusion.configuration_caat_diffusion import CAATDiffusionConfig  # noqa: E402
 from lerobot_caat.policies.caat_diffusion.modeling_caat_diffusion import CAATDiffusionPolicy  # noqa: E402

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-from lerobot_caat.bench.run import cpu_label
+from harness.run import cpu_label
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the tests' tiny sizes, not a copy
 from caat_pi0_test_utils import TINY_CAAT_FIELDS, TINY_PI0_FIELDS  # noqa: E402

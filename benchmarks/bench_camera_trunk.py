@@ -24,7 +24,7 @@ from torchvision.models import resnet18
 from torchvision.models._utils import IntermediateLayerGetter
 from torchvision.ops.misc import FrozenBatchNorm2d
 
-from lerobot_caat.bench.run import cpu_label
+from harness.run import cpu_label
 
 CUTS = ("layer4", "layer3", "layer2")
 

@@ -74,7 +74,7 @@ def main() -> None:
         print(json.dumps(measure(args.dataset_root, args.child, args.batch, args.batches, args.workers)))
         return
 
-    from lerobot_caat.bench.run import cpu_label
+    from harness.run import cpu_label
 
     print(
         f"# data loading, {cpu_label()}, {os.cpu_count()} cores, batch {args.batch}, {args.workers} workers, "

@@ -19,7 +19,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from policy_setup import argument_parser, build, policy_fields
 
 import lerobot_caat  # noqa: F401
-from lerobot_caat.bench.run import cpu_label
+from harness.run import cpu_label
 
 IMPLEMENTATIONS = {
     "single tensor (LeRobot's on CPU)": {},

@@ -39,7 +39,7 @@ from policy_setup import argument_parser, build, policy_fields
 from timing import paired_ratio, run_interleaved, timed
 
 import lerobot_caat  # noqa: F401
-from lerobot_caat.bench.run import cpu_label
+from harness.run import cpu_label
 from lerobot_caat.core import token_packing
 from lerobot_caat.core.tactile_tokenizer import CAATModule
 

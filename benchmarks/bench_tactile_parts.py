@@ -25,7 +25,7 @@ import torch
 import torchvision
 from torch import nn
 
-from lerobot_caat.bench.run import cpu_label
+from harness.run import cpu_label
 from lerobot_caat.core.contact_detector import ContactDetector
 from lerobot_caat.core.tactile_encoder import PatchTactileEncoder, patch_linear
 

@@ -28,10 +28,10 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from lerobot_caat.bench.evaluate import evaluate, load_policy
-from lerobot_caat.bench.grid import GridConfig
-from lerobot_caat.bench.run import GridRunner, _git_commit, machine_description
-from lerobot_caat.bench.stats import paired_difference
+from harness.evaluate import evaluate, load_policy
+from harness.grid import GridConfig
+from harness.run import GridRunner, _git_commit, machine_description
+from harness.stats import paired_difference
 
 WEIGHTS = "model.safetensors"
 

@@ -20,7 +20,12 @@ Float sensors (a taxel-form collection, `--env.tactile_format=taxels`): name the
         --tactile_value_range -2 2 -2 6 0 10 -0.04 0.04 -0.01 0.01 -0.04 0.04
 
 (the `image` reference is then the collector's `meta/tactile_reference/<name>.npy`; the applied default is
-`DEFAULT_THRESHOLDS[(form, score)]` where one was chosen, else the sweep's value).
+`DEFAULT_THRESHOLDS[(form, score)]` where one was chosen, else the sweep's value). `--as_points` scores the
+taxel arrays (C, H, W) as what point-force sensors record, a set of H*W points with C values each (the marker
+form: no resizing, the changed fraction of points).
+
+Smaller collections (video-encoded images, `lerobot-caat-collect --dataset.video=true`, the taxel form):
+`--train_episodes=20` chooses on episodes 0..19 and holds out the rest.
 """
 
 from __future__ import annotations
@@ -29,13 +34,17 @@ import argparse
 import datetime
 import json
 import platform
+import re
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from lerobot_caat.core.reference import load_reference_image
 from lerobot_caat.datasets.contact_labels import (
+    DEFAULT_THRESHOLD,
+    DEFAULT_THRESHOLDS,
     ContactScoreConfig,
     best_threshold,
     binary_metrics,
@@ -44,9 +53,9 @@ from lerobot_caat.datasets.contact_labels import (
     score_dataset,
 )
 from lerobot_caat.pretrain.data import TactileDatasetsConfig, load_tactile_frames
-from lerobot_caat.scripts.label_contact import DEFAULT_THRESHOLD, DEFAULT_THRESHOLDS
 
-TRAIN_EPISODES, HELD_OUT = range(0, 100), range(100, 150)
+# Episodes 0..train_episodes-1 choose the threshold; the rest are held out (--train_episodes).
+TRAIN_EPISODES = 100
 
 
 def _scores(frames, reference: torch.Tensor, cfg: ContactScoreConfig, chunk: int = 512) -> np.ndarray:
@@ -56,6 +65,36 @@ def _scores(frames, reference: torch.Tensor, cfg: ContactScoreConfig, chunk: int
         ref = reference[idx] if reference.ndim == 5 else reference.expand(len(idx), *reference.shape)
         out.append(contact_score(frames.frames[idx], ref, cfg))
     return torch.cat(out).numpy()
+
+
+def _name(root: Path) -> str:
+    """The collection's name without its size and seed: "LiftBottle-v0_video_30ep_seed0" -> "LiftBottle-v0_video"."""
+    return re.sub(r"_\d+ep_seed\d+$", "", root.name)
+
+
+def _point_scores(root: Path, keys: list[str], references: list[str] | None, cfg: ContactScoreConfig):
+    """Scores of (C, H, W) taxel arrays laid out as sets of H*W points with C values (the marker form), with
+    each episode's first frame or the ``.npy`` references; returns (scores (N, S), episode (N,), labels (N, S))."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    def points(x: torch.Tensor) -> torch.Tensor:  # (..., C, H, W) -> (..., C, 1, H*W)
+        return x.flatten(-2).unsqueeze(-2)
+
+    ds = LeRobotDataset(f"local/{root.name}", root=root)
+    fixed = None
+    if references:
+        fixed = points(torch.stack([load_reference_image(r, "taxels") for r in references]))
+    scores, episodes, labels, first = [], [], [], {}
+    for batch in torch.utils.data.DataLoader(ds, batch_size=256, shuffle=False):
+        frames = points(torch.stack([batch[k].float() for k in keys], dim=1))
+        ep = batch["episode_index"].reshape(-1)
+        for i in torch.nonzero(batch["frame_index"].reshape(-1) == 0).flatten().tolist():
+            first[int(ep[i])] = frames[i]
+        ref = fixed.expand_as(frames) if fixed is not None else torch.stack([first[int(e)] for e in ep])
+        scores.append(contact_score(frames, ref, cfg, "markers"))
+        episodes.append(ep)
+        labels.append(batch["observation.contact"].float())
+    return torch.cat(scores).numpy(), torch.cat(episodes).numpy(), torch.cat(labels).numpy()
 
 
 def _fmt(m: dict) -> str:
@@ -69,6 +108,10 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     ap.add_argument("--tactile_keys", nargs="+", default=None, help="float sensors: their dataset keys")
     ap.add_argument("--tactile_value_range", nargs="+", type=float, default=None, help="their range map")
+    ap.add_argument(
+        "--train_episodes", type=int, default=TRAIN_EPISODES, help="episodes that choose; the rest held out"
+    )
+    ap.add_argument("--as_points", action="store_true", help="score (C, H, W) taxels as H*W points")
     args = ap.parse_args()
     if args.tactile_keys:
         return float_main(args)
@@ -77,16 +120,16 @@ def main() -> None:
     runs: dict[tuple[str, str, str], dict] = {}
     fitting: dict[str, str] = {}
     for root in map(Path, args.datasets):
-        task = root.name.split("_")[0]
+        task = _name(root)
         frames = load_tactile_frames(
             TactileDatasetsConfig(
                 repo_ids=[f"local/{root.name}"], roots=[str(root)], val_fraction=1 / 3, num_workers=1
             )
         )
         ep = frames.episode.numpy()
-        if ep.max() + 1 != 150:
+        if ep.max() + 1 <= args.train_episodes:
             raise ValueError(
-                f"{root}: expected 150 episodes (0..99 train, 100..149 held out), got {ep.max() + 1}."
+                f"{root}: {ep.max() + 1} episodes, none left to hold out after --train_episodes={args.train_episodes}."
             )
         truth = frames.labels.numpy() > 0.5
         starts_in_contact = bool(truth[np.r_[0, np.nonzero(np.diff(ep))[0] + 1]].any())
@@ -98,7 +141,7 @@ def main() -> None:
             "first_frame": frames.references[frames.episode],
             "image": load_reference_images(ref_files, frames.keys),
         }
-        train, held = np.isin(ep, TRAIN_EPISODES), np.isin(ep, HELD_OUT)
+        train, held = ep < args.train_episodes, ep >= args.train_episodes
         for score in ("changed_fraction", "mean_abs"):
             cfg = ContactScoreConfig(score=score, pixel_epsilon=args.pixel_epsilon)
             for ref_name, reference in references.items():
@@ -119,7 +162,8 @@ def main() -> None:
     # The command's default is the changed_fraction sweep's value, rounded; mean_abs keeps its sweep value.
     applied = {"changed_fraction": DEFAULT_THRESHOLD, "mean_abs": defaults["mean_abs"][0]}
     header = (
-        "| task (contact rate) | score | reference | own threshold (eps 0-99) | acc | prec | recall "
+        f"| task (contact rate) | score | reference | own threshold (eps 0-{args.train_episodes - 1}) | acc "
+        "| prec | recall "
         "| suite threshold | acc | prec | recall | no-contact max / contact min score |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|---|"
     )
@@ -151,7 +195,8 @@ def main() -> None:
         }
     stamp = f"{platform.node()} ({platform.processor() or platform.machine()}), {datetime.date.today()}"
     print(
-        f"\n{stamp}, {time.perf_counter() - t0:.0f} s. Suite thresholds (all tasks' episodes 0-99, fitting "
+        f"\n{stamp}, {time.perf_counter() - t0:.0f} s. Suite thresholds (all tasks' episodes "
+        f"0-{args.train_episodes - 1}, fitting "
         "reference): " + ", ".join(f"{k} {v[0]:.4g} (train accuracy {v[1]:.4f})" for k, v in defaults.items())
     )
     print(f"\n{header}")
@@ -167,7 +212,7 @@ def float_main(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     runs, forms = {}, set()
     for root in map(Path, args.datasets):
-        task = root.name.split("_")[0]
+        task = _name(root)
         npy = [
             str(root / "meta" / "tactile_reference" / f"{k.rsplit('.', 1)[-1]}.npy")
             for k in args.tactile_keys
@@ -177,19 +222,23 @@ def float_main(args: argparse.Namespace) -> None:
                 score=score, pixel_epsilon=args.pixel_epsilon, tactile_value_range=args.tactile_value_range
             )
             for ref_name, refs in (("first_frame", None), ("image", npy)):
-                scored = score_dataset(
-                    f"local/{root.name}",
-                    root,
-                    cfg,
-                    args.tactile_keys,
-                    refs,
-                    "observation.contact",
-                    progress=False,
-                )
-                forms.add(scored.form)
-                truth = scored.labels > 0.5
-                train, held = np.isin(scored.episode, TRAIN_EPISODES), np.isin(scored.episode, HELD_OUT)
-                s = scored.scores
+                if args.as_points:
+                    s, episode, labels = _point_scores(root, args.tactile_keys, refs, cfg)
+                    forms.add("markers")
+                else:
+                    scored = score_dataset(
+                        f"local/{root.name}",
+                        root,
+                        cfg,
+                        args.tactile_keys,
+                        refs,
+                        "observation.contact",
+                        progress=False,
+                    )
+                    s, episode, labels = scored.scores, scored.episode, scored.labels
+                    forms.add(scored.form)
+                truth = labels > 0.5
+                train, held = episode < args.train_episodes, episode >= args.train_episodes
                 runs[(task, score, ref_name)] = (
                     s[train],
                     truth[train],
@@ -200,9 +249,11 @@ def float_main(args: argparse.Namespace) -> None:
     (form,) = forms
     print(
         f"\n{platform.node()}, {datetime.date.today()}, {time.perf_counter() - t0:.0f} s; {form} {args.tactile_keys}"
+        + (" (taxels as points)" if args.as_points else "")
     )
     print(
-        "| task (contact rate) | score | reference | threshold (eps 0-99) | acc | prec | recall | applied | acc | prec | recall | no-contact max / contact min |"
+        f"| task (contact rate) | score | reference | threshold (eps 0-{args.train_episodes - 1}) | acc | prec "
+        "| recall | applied | acc | prec | recall | no-contact max / contact min |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     results = {}

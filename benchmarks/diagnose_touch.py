@@ -32,38 +32,19 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import lerobot_caat  # noqa: F401
-from lerobot_caat.bench.evaluate import load_policy
+from harness.evaluate import load_policy
 from lerobot_caat.core.constants import ModalityGroup
+from lerobot_caat.diagnosis.episodes import batches, episode_bounds, episode_frames, episode_range
+from lerobot_caat.diagnosis.probes import ridge_r2
+from lerobot_caat.diagnosis.readout import modality_masses, tactile_state
 from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
 
 GRIP = 4  # action / state index of the grip command (state: 6)
 GROUPS = {"tactile": ModalityGroup.TACTILE, "camera": ModalityGroup.CAMERA, "proprio": ModalityGroup.PROPRIO}
 
 
-def episode_range(text: str) -> list[int]:
-    lo, hi = (int(x) for x in text.split("-"))
-    return list(range(lo, hi + 1))
-
-
 def frames_of(ds: LeRobotDataset, episodes: list[int], stride: int) -> list[int]:
-    ep = ds.meta.episodes
-    out = []
-    for e in episodes:
-        start, stop = int(ep["dataset_from_index"][e]), int(ep["dataset_to_index"][e])
-        out.extend(range(start, stop, stride))
-    return out
-
-
-def batches(ds, indices, size):
-    for i in range(0, len(indices), size):
-        items = [ds[j] for j in indices[i : i + size]]
-        batch = {}
-        for k in items[0]:
-            if isinstance(items[0][k], torch.Tensor):
-                batch[k] = torch.stack([it[k] for it in items])
-            else:
-                batch[k] = [it[k] for it in items]
-        yield batch
+    return [i for _, _, i in episode_frames(episode_bounds(ds.meta, episodes), stride)]
 
 
 @torch.no_grad()
@@ -88,9 +69,10 @@ def run_policy(ckpt: str, task: str, ds: LeRobotDataset, indices: list[int], pat
         out["contact"].append((label.reshape(len(label), -1).amax(1) > 0.5) if label is not None else None)
         if not has_tactile:
             continue
-        out["z"].append(rec["contact"].cpu())
+        state = tactile_state(policy, rec, len(raw["action"]))
+        out["z"].append(state["contact"])
         keep = rec["keep"].cpu()  # (B, S*N)
-        out["keep"].append(keep.float().mean(1))
+        out["keep"].append(state["keep_ratio"])
         # Contact patch: tokens whose pixel patch differs from the reference.
         inputs = policy.gather_tactile(batch)
         diff = (inputs.tactile - inputs.reference).abs().mean(2)  # (B, S, H, W) in normalised units
@@ -99,14 +81,10 @@ def run_policy(ckpt: str, task: str, ds: LeRobotDataset, indices: list[int], pat
         changed = patch > patch_threshold
         out["patch_tokens"].append(changed.sum(1))
         out["patch_kept"].append((changed & keep).sum(1))
-        layout = rec["layout"]
-        # CAAT's weights are each group's softmax times its gamma: normalise to a share of the readout.
-        for name, group in GROUPS.items():
-            cols = layout.group_slice(group)
-            share = torch.stack(
-                [(w[:, :, cols].sum(-1) / w.sum(-1).clamp(min=1e-9)).mean(-1) for w in rec["weights"]]
-            ).mean(0)
-            out[f"{name}_mass"].append(share.cpu())
+        # CAAT's weights are each group's softmax times its gamma: shares of the readout.
+        masses = modality_masses(policy, rec)
+        for name in GROUPS:
+            out[f"{name}_mass"].append(masses[name])
         if rec["contributions"]:  # caat_act records each group's part of the readout
             per_layer = [torch.stack([layer[g] for g in GROUPS.values()]) for layer in rec["contributions"]]
             norms = torch.stack(per_layer).mean(0)  # (groups, B, Lq) mean over decoder layers
@@ -119,30 +97,6 @@ def run_policy(ckpt: str, task: str, ds: LeRobotDataset, indices: list[int], pat
         out["tactile_features"].append(pooled.flatten(1).cpu())
         out["state"].append(raw["observation.state"])
     return {k: torch.cat(v).numpy() if v and v[0] is not None else None for k, v in out.items()}
-
-
-def _ridge_fit_predict(x_train, y_train, x_test, alpha):
-    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
-    a, b = (x_train - mu) / sd, (x_test - mu) / sd
-    a = np.hstack([a, np.ones((len(a), 1))])
-    b = np.hstack([b, np.ones((len(b), 1))])
-    w = np.linalg.solve(a.T @ a + alpha * np.eye(a.shape[1]), a.T @ y_train)
-    return b @ w
-
-
-def _r2(y, pred) -> float:
-    return float(1 - ((y - pred) ** 2).sum() / ((y - y.mean()) ** 2).sum())
-
-
-def ridge_r2(x_train, y_train, x_test, y_test) -> float:
-    """Held-out R^2 of a ridge probe; the penalty is chosen on the last fifth of the training frames."""
-    cut = int(0.8 * len(x_train))
-    alphas = [0.1, 1.0, 10.0, 100.0, 1000.0]
-    val = [
-        _r2(y_train[cut:], _ridge_fit_predict(x_train[:cut], y_train[:cut], x_train[cut:], a)) for a in alphas
-    ]
-    best = alphas[int(np.argmax(val))]
-    return _r2(y_test, _ridge_fit_predict(x_train, y_train, x_test, best))
 
 
 def summarise(name: str, r: dict) -> dict:

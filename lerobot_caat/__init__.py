@@ -13,6 +13,8 @@ LeRobot's CLIs import it automatically through the ``lerobot_policy_caat`` distr
 from lerobot_caat import (
     envs,  # noqa: F401  (registers the caat_tactile env type; MuJoCo loads lazily)
     processor,  # noqa: F401  (registers caat_tactile_processor)
+    robots,  # noqa: F401  (registers the caat_tactile_sim robot type; MuJoCo loads on connect)
+    teleoperators,  # noqa: F401  (registers the caat_tactile_expert teleoperator type)
 )
 from lerobot_caat.datasets import delta_queries
 from lerobot_caat.policies.caat_act import CAATACTConfig

@@ -1,5 +1,5 @@
-"""Benchmark harness end to end: tactile ablation wrappers on real MuJoCo, and `lerobot-caat-bench` over a tiny
-grid (real lerobot-caat-collect, real lerobot-train, LeRobot's rollout) through submitit's debug executor."""
+"""Benchmark harness end to end: tactile ablation wrappers on real MuJoCo, and `benchmarks/run_grid.py` over a
+tiny grid (real lerobot-caat-collect, real lerobot-train, LeRobot's rollout) through submitit's debug executor."""
 
 from __future__ import annotations
 
@@ -9,14 +9,16 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from caat_test_utils import TINY_ACT, TINY_CAAT, run_cli  # noqa: E402
+from caat_test_utils import CLI_ENV, TINY_ACT, TINY_CAAT  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 
-from lerobot_caat.bench.evaluate import EpisodeInfoRecorder, TactileAblation  # noqa: E402
+from harness.evaluate import EpisodeInfoRecorder, TactileAblation  # noqa: E402
 from lerobot_caat.envs.configuration_caat_tactile import TACTILE_SENSORS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +53,7 @@ def test_frozen_ablation_shows_only_the_no_contact_reference_and_keeps_the_rest(
 
 
 def test_shuffled_ablation_replays_another_episodes_touch():
-    from lerobot_caat.scripts.collect import expert_seed, run_expert_episode
+    from lerobot_caat.envs.collection import expert_seed, run_expert_episode
 
     donor = run_expert_episode(_env(), 7 + 100, expert_seed(7 + 100, 0), 150)["arrays"]
     shuffled = TactileAblation(_env(), "shuffled", 100)
@@ -68,9 +70,9 @@ def test_shuffled_ablation_replays_another_episodes_touch():
 
 @pytest.mark.parametrize("mode", ["frozen", "shuffled"])
 def test_ablations_replace_the_taxel_forms_arrays_and_wrenches(mode):
+    from lerobot_caat.envs.collection import expert_seed, run_expert_episode
     from lerobot_caat.envs.constants import WRENCH_SENSORS
     from lerobot_caat.envs.tactile_env import CaatTactileEnv
-    from lerobot_caat.scripts.collect import expert_seed, run_expert_episode
 
     def env():
         return CaatTactileEnv(task="LiftBottle-v0", tactile_format="taxels", **SMALL_ENV)
@@ -123,7 +125,7 @@ def _grid(tmp_path: Path) -> Path:
 
 
 def test_a_cell_is_refused_before_it_starts_when_the_disk_is_too_full(tmp_path):
-    from lerobot_caat.bench.run import main as bench
+    from harness.run import main as bench
 
     grid = _grid(tmp_path)
     with pytest.raises(
@@ -134,12 +136,22 @@ def test_a_cell_is_refused_before_it_starts_when_the_disk_is_too_full(tmp_path):
 
 
 def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
-    """The console script fills the grid; the later runs call its `main` in this process (same code, no second
-    interpreter start-up), except `lerobot-train`, which the harness always runs as a subprocess."""
-    from lerobot_caat.bench.run import main as bench
+    """The documented command (`python benchmarks/run_grid.py`, from the repository root) fills the grid; the
+    later runs call its `main` in this process (same code, no second interpreter start-up), except
+    `lerobot-train`, which the harness always runs as a subprocess."""
+    from harness.run import main as bench
 
     grid = _grid(tmp_path)
-    out = run_cli("lerobot-caat-bench", f"--config={grid}", "--launcher=debug", timeout=900)
+    out = subprocess.run(
+        [sys.executable, "benchmarks/run_grid.py", f"--config={grid}", "--launcher=debug"],
+        cwd=ROOT,
+        env={**os.environ, **CLI_ENV},
+        capture_output=True,
+        text=True,
+        timeout=900,
+        check=False,
+    )
+    assert out.returncode == 0, f"run_grid.py failed:\n{out.stdout[-4000:]}\n{out.stderr[-8000:]}"
     cells = tmp_path / "results" / "tiny" / "cells"
     files = [
         cells / "LiftBottle-v0__camera_only__2demos__seed5.json",
@@ -213,8 +225,8 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
 
     # A shorter grid of the same cells evaluates this grid's runs instead of training them again
     # (`train_runs_from`): no learning-rate schedule, so checkpoint 2 of the 4-step run is the 2-step run.
-    from lerobot_caat.bench.grid import Cell, GridConfig
-    from lerobot_caat.bench.run import GridRunner
+    from harness.grid import Cell, GridConfig
+    from harness.run import GridRunner
 
     def derived(name: str, **changes) -> tuple[dict, Path]:
         """Another grid file: this grid with ``changes``."""

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from lerobot_caat.bench.grid import METHODS, GridConfig
-from lerobot_caat.bench.stats import paired_difference, pearson, wilson_interval
+from harness.grid import METHODS, GridConfig
+from harness.stats import paired_difference, pearson, wilson_interval
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -168,7 +168,7 @@ def test_committed_grids_are_valid_and_named_after_their_file(grid, monkeypatch)
 
 
 def test_image_references_are_each_tasks_collected_no_contact_images(tmp_path):
-    from lerobot_caat.bench.run import GridRunner
+    from harness.run import GridRunner
 
     grid = GridConfig.from_json(
         _grid(tmp_path, tasks=["InsertTube-v0"], policy_overrides={"reference_mode": "image"})
@@ -184,7 +184,7 @@ def test_image_references_are_each_tasks_collected_no_contact_images(tmp_path):
 
 
 def test_a_taxel_form_grid_has_its_own_dataset_and_npy_references(tmp_path):
-    from lerobot_caat.bench.run import GridRunner
+    from harness.run import GridRunner
 
     keys = ["observation.tactile.tactile_left", "observation.tactile.wrench_right"]
     overrides = {"reference_mode": "image", "tactile_keys": keys, "tactile_value_range": [0, 1.5]}
@@ -201,7 +201,7 @@ def test_a_taxel_form_grid_has_its_own_dataset_and_npy_references(tmp_path):
 
 
 def test_each_collected_setting_has_its_own_dataset_folder(tmp_path):
-    from lerobot_caat.bench.run import GridRunner, collection_form
+    from harness.run import GridRunner, collection_form
 
     assert collection_form({}) == ""
     assert collection_form({"observation_height": 96, "render_tactile": False}) == ""  # defaults, render only
@@ -235,7 +235,8 @@ def test_paired_differences_use_only_the_training_seeds_both_methods_have(tmp_pa
     import shutil
     from pathlib import Path
 
-    from lerobot_caat.bench.report import CellResult, write_report
+    from harness.cells import CellResult
+    from harness.report import write_report
 
     src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "pilot_paper_cpu" / "cells"
     names = [
@@ -259,8 +260,9 @@ def test_differences_pooled_over_tasks_are_the_mean_of_the_tasks_paired_differen
     import shutil
     from pathlib import Path
 
-    from lerobot_caat.bench.report import CellResult, _pooled_scores, write_report
-    from lerobot_caat.bench.stats import paired_difference
+    from harness.cells import CellResult, pooled_scores
+    from harness.report import write_report
+    from harness.stats import paired_difference
 
     src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_main" / "cells"
     (tmp_path / "cells").mkdir()
@@ -271,7 +273,7 @@ def test_differences_pooled_over_tasks_are_the_mean_of_the_tasks_paired_differen
             names = [f"{task}__{method}__100demos__seed{s}.json" for s in (1000, 1001)]
             for name in names:
                 shutil.copy(src / name, tmp_path / "cells" / name)
-            scores.append(_pooled_scores([CellResult(json.loads((src / n).read_text())) for n in names]))
+            scores.append(pooled_scores([CellResult(json.loads((src / n).read_text())) for n in names]))
         episodes = sorted(scores[0])
         assert len(episodes) == 200 and sorted(scores[1]) == episodes
         diffs_a += [scores[0][e] for e in episodes]
@@ -296,7 +298,8 @@ def test_differences_pooled_over_tasks_are_the_mean_of_the_tasks_paired_differen
 
 def test_learning_curve_table_pools_seeds_per_step_with_wilson_intervals(tmp_path):
     """Two synthetic curve cells (seeds 1 and 2, checkpoints 2 and 4, one ranked): exact pooled values."""
-    from lerobot_caat.bench.report import CellResult, curve_points, learning_curve_table
+    from harness.cells import CellResult, curve_points
+    from harness.report import learning_curve_table
 
     def cell(seed: int, wins: dict[str, int]) -> CellResult:
         checkpoints = {
@@ -335,7 +338,7 @@ def test_learning_curve_table_pools_seeds_per_step_with_wilson_intervals(tmp_pat
 
 
 def test_step_budget_is_the_smallest_step_within_five_points_of_every_methods_best():
-    from lerobot_caat.bench.report import step_budget, window_scores
+    from harness.report import step_budget, window_scores
 
     # One seed, 100 episodes per checkpoint: concat 17, 46, 58, 60, 58, 71, 54, 61 % at steps 300..2400.
     concat = {300 * (i + 1): {1000: (k, 100)} for i, k in enumerate([17, 46, 58, 60, 58, 71, 54, 61])}
@@ -359,7 +362,7 @@ def test_pool_with_adds_same_setting_cells_of_another_grid_and_leaves_out_the_re
     import shutil
     from pathlib import Path
 
-    from lerobot_caat.bench.report import write_report
+    from harness.report import write_report
 
     src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "pilot" / "cells"
     own, other = tmp_path / "own", tmp_path / "other"
@@ -406,7 +409,8 @@ def test_pool_with_naming_the_grid_itself_is_refused(tmp_path):
 def test_touch_use_median_leaves_out_episodes_whose_event_never_happened():
     """InsertTube and PutBottleInShelf leave their metric at -1 when the tube never reached the rim or the
     bottle was never released; the median is over the episodes that got there, and says how many did."""
-    from lerobot_caat.bench.report import CellResult, _touch_summary
+    from harness.cells import CellResult
+    from harness.report import _touch_summary
 
     def cell(gaps):
         episodes = [{"seed": i, "success": False, "metrics": {"release_gap": g}} for i, g in enumerate(gaps)]
@@ -422,7 +426,7 @@ def test_touch_use_median_leaves_out_episodes_whose_event_never_happened():
 def test_a_cells_commit_is_dirty_for_code_changes_but_not_for_the_harnesss_own_results(tmp_path):
     import subprocess
 
-    from lerobot_caat.bench.run import _git_commit
+    from harness.run import _git_commit
 
     def git(*args):
         subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
@@ -441,7 +445,8 @@ def test_a_cells_commit_is_dirty_for_code_changes_but_not_for_the_harnesss_own_r
 
 
 def test_outcome_table_counts_each_way_an_episode_ended_per_method():
-    from lerobot_caat.bench.report import CellResult, outcome_table
+    from harness.cells import CellResult
+    from harness.report import outcome_table
 
     def cell(method, ends):
         episodes = [
@@ -473,7 +478,8 @@ def test_paired_differences_per_training_seed_are_each_seeds_own_paired_differen
     import shutil
     from pathlib import Path
 
-    from lerobot_caat.bench.report import CellResult, write_report
+    from harness.cells import CellResult
+    from harness.report import write_report
 
     src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_main" / "cells"
     (tmp_path / "cells").mkdir()
@@ -500,7 +506,7 @@ def test_cells_table_shows_acts_l1_loss_and_the_total_loss_of_backbones_without_
     import shutil
     from pathlib import Path
 
-    from lerobot_caat.bench.report import write_report
+    from harness.report import write_report
 
     results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
     act = results / "cpu_main" / "cells" / "LiftBottle-v0__camera_only__100demos__seed1000.json"
@@ -525,7 +531,7 @@ def test_dtm_plot_pairs_each_fusion_with_and_without_masking(tmp_path):
     import shutil
     from pathlib import Path
 
-    from lerobot_caat.bench.report import write_report
+    from harness.report import write_report
 
     results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
     sources = {
@@ -550,7 +556,7 @@ def test_seed_difference_plot_needs_three_shared_seeds(tmp_path):
     import shutil
     from pathlib import Path
 
-    from lerobot_caat.bench.report import write_report
+    from harness.report import write_report
 
     cells = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_lift_ema_seeds15" / "cells"
     for name, seeds in (("three", (1007, 1008, 1009)), ("two", (1007, 1008))):
@@ -567,7 +573,7 @@ def test_seed_difference_plot_needs_three_shared_seeds(tmp_path):
 
 def _synthetic_cell(task, method, seed, checkpoint_successes, n=100):
     """A cell whose ranked checkpoints succeed on the first k of n episodes each."""
-    from lerobot_caat.bench.report import CellResult
+    from harness.cells import CellResult
 
     checkpoints = {
         str(300 * (i + 1)): {"episodes": [{"seed": e, "success": e < k} for e in range(n)]}
@@ -587,7 +593,7 @@ def test_variance_components_subtract_the_episode_noise_they_can_see():
     episode variance of d is exactly var(m ones among n) / n; the seed term follows the same algebra."""
     import statistics
 
-    from lerobot_caat.bench.variance import components, seed_aware_difference
+    from harness.variance import components, seed_aware_difference
 
     n = 100
     cells = {
@@ -630,7 +636,7 @@ def test_variance_seed_term_of_more_than_two_seeds_is_their_sample_variance_less
     of freedom; a seed evaluated on other episodes is left out of its method's sample."""
     import statistics
 
-    from lerobot_caat.bench.variance import components
+    from harness.variance import components
 
     n = 100
 
@@ -661,7 +667,7 @@ def test_per_seed_difference_is_the_t_interval_over_the_seeds_differences(capsys
     0.2, SD 0.1, t quantile 4.30 at 2 degrees of freedom; the CLI prints that row, and one shared seed raises."""
     from pathlib import Path
 
-    from lerobot_caat.bench.variance import main, per_seed_difference, seed_differences
+    from harness.variance import main, per_seed_difference, seed_differences
 
     cells = {
         ("T", 100, "caat_numerical_dtm"): {
@@ -702,7 +708,7 @@ def test_per_seed_difference_is_the_t_interval_over_the_seeds_differences(capsys
 
 
 def test_variance_groups_keep_pooled_copies_once_and_other_settings_apart():
-    from lerobot_caat.bench.variance import by_seed
+    from harness.variance import by_seed
 
     def cell(grid, signature, seed=1000):
         c = _synthetic_cell("T", "gate_dtm", seed, [40, 50])
@@ -721,7 +727,7 @@ def test_variance_cli_reproduces_the_reports_intervals_and_widens_them(capsys):
     row (-0.9 [-3.1, +1.4], docs/results.md), and the seed-and-checkpoint interval contains it."""
     from pathlib import Path
 
-    from lerobot_caat.bench.variance import main
+    from harness.variance import main
 
     results = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_main"
     main(["--results", str(results), "--pairs", "caat_numerical_dtm:concat_dtm"])
@@ -739,7 +745,7 @@ def test_seeds_needed_is_the_normal_power_formula_rounded_up():
     halving the difference quadruples the seeds; bad arguments name themselves."""
     from statistics import NormalDist
 
-    from lerobot_caat.bench.variance import seeds_needed
+    from harness.variance import seeds_needed
 
     z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(0.8)
     exact = 0.1**2 * 7 / z**2
@@ -761,7 +767,7 @@ def test_variance_cli_sizes_a_ranking_from_the_measured_terms(capsys):
     method for 5 / 10 points, the numbers docs/results.md quotes."""
     from pathlib import Path
 
-    from lerobot_caat.bench.variance import collect, components, main, seed_aware_difference, seeds_needed
+    from harness.variance import collect, components, main, seed_aware_difference, seeds_needed
 
     root = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
     results = [root / "cpu_lift_ema", root / "cpu_lift_ema_seeds"]
@@ -781,7 +787,7 @@ def test_variance_cli_sizes_a_ranking_from_the_measured_terms(capsys):
 
 
 def test_variance_checkpoint_term_from_a_step_uses_consecutive_evaluated_checkpoints():
-    from lerobot_caat.bench.variance import components
+    from harness.variance import components
 
     cells = {("T", 100, "concat_dtm"): {1000: _synthetic_cell("T", "concat_dtm", 1000, [40, 50, 50])}}
     every = components(cells)  # pairs (300, 600) and (600, 900)
@@ -792,12 +798,12 @@ def test_variance_checkpoint_term_from_a_step_uses_consecutive_evaluated_checkpo
 
 def test_report_widens_paired_intervals_with_the_run_variance_of_its_own_cells(tmp_path, capsys):
     """The committed cpu_main cells (12 methods with two seeds): each paired row's widened interval is the one
-    `lerobot_caat.bench.variance` computes from the same cells, and it contains the episode interval."""
+    `harness.variance` computes from the same cells, and it contains the episode interval."""
     import shutil
     from pathlib import Path
 
-    from lerobot_caat.bench.report import write_report
-    from lerobot_caat.bench.variance import main
+    from harness.report import write_report
+    from harness.variance import main
 
     src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_main"
     shutil.copytree(src / "cells", tmp_path / "cells")
@@ -823,7 +829,7 @@ def test_report_widens_paired_intervals_with_the_run_variance_of_its_own_cells(t
 def test_variance_skips_runs_evaluated_on_other_episodes():
     """A seed evaluated on fewer episodes than its sibling is no paired seed difference: left out, and a report
     over such cells still renders (n/a where too few pairs remain)."""
-    from lerobot_caat.bench.variance import components
+    from harness.variance import components
 
     cells = {
         ("T", 100, "concat_dtm"): {
@@ -836,7 +842,7 @@ def test_variance_skips_runs_evaluated_on_other_episodes():
 
 
 def test_plotted_points_with_fewer_seeds_than_the_rest_say_how_many():
-    from lerobot_caat.bench.plots import seed_notes
+    from harness.plots import seed_notes
 
     assert seed_notes([2, 2, 2]) == [None, None, None]
     assert seed_notes([2, 1, 2]) == [None, "1 seed", None]
@@ -851,7 +857,7 @@ def test_report_names_each_machine_and_warns_when_cells_come_from_several(tmp_pa
     import shutil
     from pathlib import Path
 
-    from lerobot_caat.bench.report import write_report
+    from harness.report import write_report
 
     src = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "cpu_lift_ema" / "cells"
     shutil.copytree(src, tmp_path / "cells")
@@ -878,7 +884,7 @@ def test_report_names_each_machine_and_warns_when_cells_come_from_several(tmp_pa
 
 def test_cpu_generation_reads_family_and_model_from_cpuinfo():
     """The "model" line, not "model name", and None where the fields are missing (not Linux, some ARM)."""
-    from lerobot_caat.bench.run import cpu_generation
+    from harness.run import cpu_generation
 
     cpuinfo = (
         "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n"
@@ -889,7 +895,7 @@ def test_cpu_generation_reads_family_and_model_from_cpuinfo():
 
 
 def test_cpu_label_names_the_generation_where_cpuinfo_has_it():
-    from lerobot_caat.bench.run import cpu_label
+    from harness.run import cpu_label
 
     cpuinfo = "cpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\n"
     assert cpu_label(cpuinfo) == "AMD EPYC (family 25 model 1)"
@@ -902,7 +908,7 @@ def test_length_free_schedules_give_the_same_rates_however_long_the_run():
     import torch
     from lerobot.optim.schedulers import DiffuserSchedulerConfig
 
-    from lerobot_caat.bench.run import LENGTH_FREE_DIFFUSER_SCHEDULES, schedule_is_length_free
+    from harness.run import LENGTH_FREE_DIFFUSER_SCHEDULES, schedule_is_length_free
 
     def rates(name: str, run_length: int) -> list[float]:
         optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1e-4)
@@ -931,8 +937,8 @@ def test_a_cell_a_pool_with_grid_finished_with_the_same_settings_is_done_and_not
     every cell no grid holds are to run."""
     import shutil
 
-    from lerobot_caat.bench.grid import Cell
-    from lerobot_caat.bench.run import GridRunner, main
+    from harness.grid import Cell
+    from harness.run import GridRunner, main
 
     monkeypatch.chdir(ROOT)
     raw = json.loads((ROOT / "benchmarks/grids/cpu_lift_ema_seeds15.json").read_text())
@@ -976,7 +982,7 @@ def test_a_cell_a_pool_with_grid_finished_with_the_same_settings_is_done_and_not
 def test_cpu_lift_ema_seeds15_counts_every_earlier_ema_seed_as_done(monkeypatch):
     """The 15-seed ranking extends the two EMA grids of seeds 1002-1006: each of their cells has its settings (else it would be
     trained again and the report would mark the grid MIXED)."""
-    from lerobot_caat.bench.run import GridRunner
+    from harness.run import GridRunner
 
     monkeypatch.chdir(ROOT)
     grid = GridConfig.from_json(ROOT / "benchmarks/grids/cpu_lift_ema_seeds15.json")

@@ -52,7 +52,7 @@ def test_peft_adds_caat_to_fully_trained_modules(tokenizer, caplog):
     peft_model = policy.wrap_with_peft(
         peft_cli_overrides={"method_type": "LORA", "r": 2, "full_training_modules": []}
     )
-    assert "adding it" in caplog.text
+    assert "adding them" in caplog.text
     trainable = {n for n, p in peft_model.named_parameters() if p.requires_grad}
     caat = [n for n in trainable if ".caat.modules_to_save." in n]
     assert len(caat) == n_caat and any(n.endswith("readout_blend.weight") for n in caat)

@@ -1,4 +1,5 @@
-"""lerobot-caat-collect: dataset contents, references, resume after interruption, CLI errors."""
+"""lerobot-caat-collect and its library (lerobot_caat.envs.collection): dataset contents, references, resume
+after interruption, CLI errors."""
 
 from __future__ import annotations
 
@@ -20,8 +21,8 @@ BIN = Path(sys.executable).parent
 
 
 def small_cfg(root: Path, n: int, **kw):
+    from lerobot_caat.envs.collection import CollectConfig, CollectDatasetConfig
     from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
-    from lerobot_caat.scripts.collect import CollectConfig, CollectDatasetConfig
 
     env = CaatTactileEnvConfig(
         task=kw.pop("task", "PullOutKey-v0"),
@@ -38,7 +39,7 @@ def small_cfg(root: Path, n: int, **kw):
 def test_collect_writes_loadable_dataset(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_caat.scripts.collect import collect
+    from lerobot_caat.envs.collection import collect
 
     root = tmp_path / "ds"
     collect(small_cfg(root, 2, num_workers=1))
@@ -72,7 +73,7 @@ def test_collect_writes_loadable_dataset(tmp_path):
 def test_collect_is_worker_count_independent_and_resumes(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_caat.scripts import collect as C
+    from lerobot_caat.envs import collection as C
 
     # interrupted run: stage some attempts, leave a torn temporary file and a half-built dataset behind
     root = tmp_path / "ds"
@@ -114,7 +115,7 @@ def test_collect_is_worker_count_independent_and_resumes(tmp_path):
 
 
 def test_collect_resume_refuses_changed_settings(tmp_path):
-    from lerobot_caat.scripts import collect as C
+    from lerobot_caat.envs import collection as C
 
     root = tmp_path / "ds"
     C._prepare_staging(small_cfg(root, 2), root)

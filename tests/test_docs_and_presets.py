@@ -1,9 +1,10 @@
-"""The README's config table and the train presets stay in sync with the code."""
+"""The user docs (README, configuration reference, results) and the train presets stay in sync with the code."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -15,10 +16,40 @@ from lerobot_caat.core.config import CAATConfig
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_readme_documents_every_caat_field():
+def test_configuration_doc_documents_every_caat_field():
+    table = (ROOT / "docs" / "configuration.md").read_text()
+    missing = [f.name for f in dataclasses.fields(CAATConfig) if f"| `{f.name}` |" not in table]
+    assert not missing, f"docs/configuration.md's table lacks {missing}"
+
+
+def test_readme_opens_with_a_status_section_and_stays_short():
     readme = (ROOT / "README.md").read_text()
-    missing = [f.name for f in dataclasses.fields(CAATConfig) if f"| `{f.name}` |" not in readme]
-    assert not missing, f"README config table lacks {missing}"
+    first_lines = readme.splitlines()[:40]
+    assert "## Status" in first_lines, "README must have a `## Status` heading within its first 40 lines"
+    words = len(readme.split())
+    assert words <= 2500, f"README has {words} words, at most 2500 allowed"
+
+
+def test_results_report_stays_short():
+    words = len((ROOT / "docs" / "results.md").read_text().split())
+    assert words <= 4000, f"docs/results.md has {words} words, at most 4000 allowed"
+
+
+def test_user_docs_hold_no_progress_log_text():
+    pattern = re.compile(r"\bsession \d+|\bProgress \(|lost with the machine|Not done yet", re.IGNORECASE)
+    hits = [
+        f"{path.relative_to(ROOT)}: {match.group(0)!r}"
+        for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+        for match in pattern.finditer(path.read_text())
+    ]
+    assert not hits, f"progress-log text in the user docs: {hits}"
+
+
+def test_readme_links_resolve():
+    readme = (ROOT / "README.md").read_text()
+    targets = {t for t in re.findall(r"\]\(([^)#]+)\)", readme) if "://" not in t}
+    missing = sorted(t for t in targets if not (ROOT / t).exists())
+    assert not missing, f"README links to missing files: {missing}"
 
 
 def test_readme_names_the_two_setup_commands():

@@ -37,7 +37,7 @@ def test_bad_tactile_format_names_the_key_and_the_valid_values():
     import draccus
     from lerobot.envs.factory import make_env_config
 
-    from lerobot_caat.scripts.collect import CollectConfig
+    from lerobot_caat.envs.collection import CollectConfig
 
     with pytest.raises(ValueError, match=r"--env\.tactile_format='taxel' is invalid.*\['rgb', 'taxels'\]"):
         make_env_config("caat_tactile", task="LiftBottle-v0", tactile_format="taxel")
@@ -163,8 +163,8 @@ def test_lerobot_vector_env_batch_has_observation_tactile_keys():
 def test_collect_console_script_records_the_taxel_form(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_caat.envs import collection as C
     from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
-    from lerobot_caat.scripts import collect as C
 
     root = tmp_path / "ds"
     exe = BIN / "lerobot-caat-collect"

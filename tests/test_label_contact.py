@@ -95,10 +95,10 @@ def test_train_two_steps_on_labelled_dataset(labelled, tmp_path):
     assert (ckpt / "model.safetensors").is_file()
 
 
-@pytest.mark.parametrize(("form", "threshold"), [("vector", None), ("markers", 0.2)])
+@pytest.mark.parametrize(("form", "threshold"), [("vector", None), ("markers", None), ("markers", 0.2)])
 def test_float_sensors_are_labelled_in_fractions_of_their_value_range(tmp_path, form, threshold):
     """Wrenches (mean |w - w_ref| in fractions of the range, the suite's default threshold) and marker sets
-    (changed fraction: 3 of 9 markers pushed in contact)."""
+    (changed fraction: 3 of 9 markers pushed in contact; the default threshold and a given one)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from test_tactile_points import KEYS, RANGES, write_point_dataset
 
@@ -136,8 +136,7 @@ def test_float_sensors_without_a_chosen_default_need_a_threshold(tmp_path):
         output=DatasetRef("x", str(tmp_path / "labelled")),
         tactile_keys=KEYS["markers"],
         tactile_value_range=RANGES["markers"],
+        score="mean_abs",
     )
-    with pytest.raises(
-        ValueError, match=r"no default `--threshold` for markers sensors with score=changed_fraction"
-    ):
+    with pytest.raises(ValueError, match=r"no default `--threshold` for markers sensors with score=mean_abs"):
         label_contact(cfg)

@@ -188,9 +188,8 @@ def test_the_per_channel_range_map_is_exact():
         ({"tactile_value_range": [0.0, 1.0, 0.0, 1.0, 0.0, 1.0]}, r"6 numbers.*4 numbers for the 2-channel"),
         ({"tactile_value_range": [0.0, 1.0, 2.0]}, r"tactile_value_range.*one such pair per channel"),
         ({"tactile_change_threshold": 1.5}, r"tactile_change_threshold.*\[0, 1\]"),
-        ({"tactile_value_range": None}, r"float arrays \(markers\): set `tactile_value_range"),
     ],
-    ids=["timm", "token_grid", "range_count", "odd_range", "threshold", "no_range"],
+    ids=["timm", "token_grid", "range_count", "odd_range", "threshold"],
 )
 def test_bad_point_settings_are_refused_naming_the_field(overrides, match):
     with pytest.raises(ValueError, match=match):

@@ -124,9 +124,10 @@ def test_a_wrench_beside_taxel_sensors_is_refused_as_mixed_forms():
         taxel_config(features=feats, tactile_keys=[*TAXEL_KEYS, wrench])
 
 
-def test_taxel_sensors_need_the_value_range():
-    with pytest.raises(ValueError, match=r"tactile_value_range"):
-        taxel_config(tactile_value_range=None)
+def test_taxel_sensors_need_the_value_range_or_the_datasets_stats():
+    cfg = taxel_config(tactile_value_range=None)  # the range defaults to the stats the processors get
+    with pytest.raises(ValueError, match=r"no `tactile_value_range`.*dataset's min / max.*stats"):
+        make_caat_act_pre_post_processors(cfg, dataset_stats=None)
 
 
 @pytest.mark.parametrize("value_range", [(1.0, 1.0), (2.0, 0.0), (0.0, float("inf"))])

@@ -8,10 +8,12 @@ LeRobot's ``set_dataset_feature_metadata`` hook and from ``validate_features``),
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
 from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import OBS_STATE
 
 from lerobot_caat.core.constants import (
     FUSION_MODES,
@@ -21,6 +23,11 @@ from lerobot_caat.core.constants import (
     TACTILE_ENCODERS,
     TACTILE_NORMALIZATIONS,
 )
+from lerobot_caat.core.state_columns import state_sensors
+from lerobot_caat.core.tactile_ranges import dataset_value_range
+from lerobot_caat.core.tactile_windows import window_form, window_frame_shape
+
+logger = logging.getLogger(__name__)
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -65,16 +72,38 @@ class CAATConfig:
     use_tactile: bool = True
     # Keys that are tactile sensors: images, or float arrays: taxels (C, H, W) / (H, W), marker sets (N, 2) /
     # (N, 3) (a 2-D shape whose last dim is 2 or 3), force/wrench vectors (D,). One form per policy. None:
-    # every visual key whose name contains "tactile" (images only). [] : none.
+    # every visual key whose name contains "tactile" (images only; none when `tactile_state_sensors` is set).
+    # [] : none.
     tactile_keys: list[str] | None = None
+    # Tactile sensors recorded as named columns of `observation.state` (how stock `lerobot-record` stores a
+    # robot's floats, e.g. the `so101_paxini` robot's fingertip forces after its joints): each name takes the
+    # columns named `<name>.…` out of the state the backbone sees and makes a sensor
+    # `observation.tactile.<name>` of them, its form read from the names: `<name>.f<k>.p<ii>.<axis>` one point
+    # set (P, 3) per fingertip (`....<name>.f<k>` for several), `<name>.t<n>.…` a window (see
+    # `tactile_window`), else a vector in name order (lerobot_caat.core.state_columns). The preprocessor
+    # splits a robot's raw state the same way.
+    tactile_state_sensors: list[str] = field(default_factory=list)
+    # The names of `observation.state`'s columns as recorded (filled from the dataset with
+    # `tactile_state_sensors`; saved with the checkpoint): what the preprocessor splits raw states by.
+    tactile_state_names: list[str] | None = None
+    # Float arrays of `tactile_keys` carry a leading time axis, T samples per frame, oldest first: (T, P, 3)
+    # point sets, (T, C) vectors, (T, H, W) / (T, C, H, W) taxels. A window enters as its latest sample plus
+    # its change over the window (lerobot_caat.core.tactile_windows). None: no key is a window, and a 3-D float
+    # array whose last dim is 2 or 3 ((T, P, 3) or taxels?) is refused as ambiguous. State sensors named
+    # `<name>.t<n>.…` are windows whatever this says.
+    tactile_window: bool | None = None
+    # Raw per-frame shape (T, ...) of each tactile window (filled by the split; saved with the checkpoint).
+    tactile_window_shapes: dict[str, list[int]] = field(default_factory=dict)
     # Tactile features split out of `input_features` (filled from the dataset/env; saved with the checkpoint):
     # images and taxels as (C, H, W), marker sets as (N, C), vectors as (D,).
     tactile_features: dict[str, PolicyFeature] = field(default_factory=dict)
     # Taxel keys recorded as (H, W) (filled by the split; saved with the checkpoint): their frames get C = 1.
     tactile_keys_2d: list[str] = field(default_factory=list)
-    # Float sensors only (taxels, markers, vectors; required there): [lo, hi] of the raw values, mapped lo -> 0,
-    # hi -> 1 (then `tactile_normalization`: lo -> -1, hi -> +1), or [lo_1, hi_1, ..., lo_C, hi_C] per channel
-    # (a wrench's forces and torques). Fixed, never dataset std; values outside are not clipped.
+    # Float sensors only (taxels, markers, vectors): [lo, hi] of the raw values, mapped lo -> 0, hi -> 1 (then
+    # `tactile_normalization`: lo -> -1, hi -> +1), or [lo_1, hi_1, ..., lo_C, hi_C] per channel (a wrench's
+    # forces and torques; a window's sample channels). Fixed, never dataset std; values outside are not
+    # clipped. None: the training dataset's recorded per-channel min / max (LeRobot's stats; signed values
+    # stay signed), filled in when the processors are made, logged and saved with the checkpoint.
     tactile_value_range: list[float] | None = None
     # (height, width) every tactile frame (and its reference) is resized to before encoding. Paper: 256x256.
     tactile_image_size: tuple[int, int] = (64, 64)
@@ -150,6 +179,21 @@ class CAATConfig:
     freeze_contact_detector: bool = False
     # In training, switch gammas with the ground-truth label instead of the detector's z (when present).
     use_ground_truth_contact: bool = False
+    # fusion="caat" on training data without `contact_label_key` and without `contact_detector_path`: derive
+    # per-frame labels in training from |T_t - T_ref| with `lerobot-caat-label-contact`'s rule (logged once,
+    # with the derived contact rates; degenerate labels stop the run), so the detector learns when to switch.
+    # False: refuse to train without recorded labels (write them with `lerobot-caat-label-contact`).
+    derive_contact_labels: bool = True
+    # The derived labels' threshold: contact where the score of |T_t - T_ref| exceeds it. None: the command's
+    # default for the sensors' form (images, taxel arrays, point sets: changed fraction 0.125; vectors: mean
+    # |change| 0.008). docs/contact_labels.md.
+    derived_contact_threshold: float | None = None
+    # The derived labels' per-pixel (taxel, marker) change that counts as changed, in [0, 1] units or fractions
+    # of `tactile_value_range` (the command's `--pixel_epsilon`).
+    derived_contact_pixel_epsilon: float = 0.06
+    # Filled in training (saved with the checkpoint; the Hub card reports it): where the contact labels came
+    # from, {"source": "recorded" | "derived" | "none", ...}.
+    contact_label_source: dict | None = None
 
     # --- Fusion ---
     # "caat": per-modality readout + contact-aware scaling; "concat": plain joint attention; "gate": scalar gate.
@@ -203,6 +247,14 @@ class CAATConfig:
             )
         if not 0.0 <= self.contact_threshold <= 1.0:
             raise ValueError(f"`contact_threshold` must be in [0, 1], got {self.contact_threshold}.")
+        if self.derived_contact_threshold is not None and not self.derived_contact_threshold >= 0:
+            raise ValueError(
+                f"`derived_contact_threshold` must be >= 0 (None: the default), got {self.derived_contact_threshold}."
+            )
+        if not 0.0 < self.derived_contact_pixel_epsilon < 1.0:
+            raise ValueError(
+                f"`derived_contact_pixel_epsilon` must be in (0, 1), got {self.derived_contact_pixel_epsilon}."
+            )
         if not -1.0 <= self.mask_threshold <= 1.0:
             raise ValueError(
                 f"`mask_threshold` (cosine similarity) must be in [-1, 1], got {self.mask_threshold}."
@@ -283,7 +335,37 @@ class CAATConfig:
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, dict]) -> None:
         """LeRobot's ``make_policy`` hook, called once input features are known."""
+        if self.tactile_state_sensors:
+            if OBS_STATE not in dataset_features:
+                raise KeyError(
+                    f"`tactile_state_sensors` {list(self.tactile_state_sensors)} selects columns of {OBS_STATE!r}, "
+                    f"which the dataset does not have (features: {sorted(dataset_features)})."
+                )
+            names = dataset_features[OBS_STATE].get("names")
+            if isinstance(names, dict) and len(names) == 1:  # older datasets: {"motors": [...]}
+                names = next(iter(names.values()))
+            # Refuses a state without names and selections that match nothing or overlap.
+            state_sensors(OBS_STATE, names, self.tactile_state_sensors)
+            self.tactile_state_names = list(names)
         self.split_tactile_features()
+
+    def set_value_range_from_stats(self, stats: dict | None) -> None:
+        """Float sensors without a `tactile_value_range`: take the dataset's recorded per-channel min / max
+        (:func:`~lerobot_caat.core.tactile_ranges.dataset_value_range`). A given range wins."""
+        if (
+            not self.has_tactile
+            or not self.tactile_float
+            or self.tactile_value_range is not None
+            or not stats
+        ):
+            return
+        self.tactile_value_range = dataset_value_range(self, stats)
+        logger.info(
+            "tactile sensors %s: no `tactile_value_range` given, using the dataset's per-channel min / max %s "
+            "(saved with the checkpoint; set `--policy.tactile_value_range` to fix another).",
+            list(self.tactile_features),
+            [round(v, 6) for v in self.tactile_value_range],
+        )
 
     def split_tactile_features(self) -> None:
         """Move tactile (and reference / contact-label) keys out of ``input_features``. Idempotent."""
@@ -293,9 +375,11 @@ class CAATConfig:
         features.pop(self.contact_label_key, None)
         for key in self.reference_keys or []:
             features.pop(key, None)
+        self._split_state_sensors(features)
         visual = [k for k, ft in features.items() if ft.type is FeatureType.VISUAL]
         if self.tactile_keys is None:
-            tactile = [k for k in visual if "tactile" in k]  # auto-detection: images only
+            # auto-detection: images only
+            tactile = [] if self.tactile_state_sensors else [k for k in visual if "tactile" in k]
         else:
             missing = [k for k in self.tactile_keys if k not in features and k not in self.tactile_features]
             if missing:
@@ -318,12 +402,78 @@ class CAATConfig:
             )
         self._validate_tactile_features()
 
-    def _tactile_feature(self, key: str, ft: PolicyFeature) -> PolicyFeature:
+    def _split_state_sensors(self, features: dict[str, PolicyFeature]) -> None:
+        """Move the `tactile_state_sensors` columns of ``features``' state into tactile features (in place)."""
+        if not self.tactile_state_sensors:
+            return
+        if self.tactile_state_names is None:
+            raise ValueError(
+                f"`tactile_state_sensors` {list(self.tactile_state_sensors)} selects columns of {OBS_STATE!r} by "
+                "name, but the names are unknown: they are read from the dataset's features (`lerobot-train` "
+                "does; a dataset without names for its state columns cannot be split) or set "
+                "`tactile_state_names`."
+            )
+        sensors, kept = state_sensors(OBS_STATE, self.tactile_state_names, self.tactile_state_sensors)
+        state = features.get(OBS_STATE)
+        width = None if state is None else tuple(state.shape)
+        if all(s.key in self.tactile_features for s in sensors) and width in ((len(kept),), None):
+            return  # split already
+        if width != (len(self.tactile_state_names),):
+            raise ValueError(
+                f"{OBS_STATE!r} has shape {width}, but `tactile_state_names` names "
+                f"{len(self.tactile_state_names)} columns."
+            )
+        for sensor in sensors:
+            if sensor.key in features:
+                raise ValueError(
+                    f"`tactile_state_sensors`: the sensor made of the {sensor.key.rsplit('.', 1)[-1]!r} columns would "
+                    f"be {sensor.key!r}, which is already a feature of the dataset; rename one of them."
+                )
+            logger.info(
+                "tactile sensor %s: %d state columns, a %s.", sensor.key, len(sensor.columns), sensor.form
+            )
+            ft = PolicyFeature(type=FeatureType.STATE, shape=sensor.shape)
+            self.tactile_features[sensor.key] = self._tactile_feature(sensor.key, ft, window=sensor.window)
+        if kept:
+            features[OBS_STATE] = PolicyFeature(type=FeatureType.STATE, shape=(len(kept),))
+        else:
+            features.pop(OBS_STATE)
+
+    def _tactile_feature(self, key: str, ft: PolicyFeature, window: bool | None = None) -> PolicyFeature:
         """The tactile feature of ``key``: images as they are; float arrays (STATE) as taxels (C, H, W), marker
-        sets (N, C) or vectors (D,) (:func:`float_tactile_form`)."""
+        sets (N, C) or vectors (D,) (:func:`float_tactile_form`); windows (``window``, else `tactile_window`) as
+        their frames (:func:`~lerobot_caat.core.tactile_windows.window_frame_shape`)."""
         shape = tuple(ft.shape)
         if ft.type is FeatureType.VISUAL:
             return ft
+        window = self.tactile_window is True if window is None else window
+        if ft.type is FeatureType.STATE and window:
+            try:
+                frame_shape = window_frame_shape(shape)
+            except ValueError as e:
+                raise ValueError(f"tactile key {key!r} (`tactile_window`): {e}") from e
+            self.tactile_window_shapes[key] = list(shape)
+            logger.info(
+                "tactile sensor %s: a window of %d %s samples %s, entering as its latest sample and its change "
+                "over the window, %s.",
+                key,
+                shape[0],
+                window_form(shape),
+                shape[1:],
+                frame_shape,
+            )
+            return PolicyFeature(type=FeatureType.STATE, shape=frame_shape)
+        if (
+            ft.type is FeatureType.STATE
+            and len(shape) == 3
+            and shape[2] in (2, 3)
+            and self.tactile_window is None
+        ):
+            raise ValueError(
+                f"tactile key {key!r} has shape {shape}: a window of {shape[0]} point sets {shape[1:]} (T, P, C) or a "
+                f"{shape[0]}-channel {shape[1]}x{shape[2]} taxel array (C, H, W)? Say which: "
+                "`--policy.tactile_window=true` (the first axis is time) or `--policy.tactile_window=false`."
+            )
         form = float_tactile_form(shape) if ft.type is FeatureType.STATE else None
         if form is None:
             raise ValueError(
@@ -337,6 +487,7 @@ class CAATConfig:
             if key not in self.tactile_keys_2d:
                 self.tactile_keys_2d.append(key)
             shape = (1, *shape)
+        logger.info("tactile sensor %s: %s of shape %s.", key, form, tuple(ft.shape))
         return PolicyFeature(type=FeatureType.STATE, shape=shape)
 
     @property
@@ -376,11 +527,16 @@ class CAATConfig:
             )
         shapes = {k: tuple(ft.shape) for k, ft in self.tactile_features.items()}
         form = self.tactile_form
-        if self.tactile_float and self.tactile_value_range is None:
+        windows = [k for k in self.tactile_features if k in self.tactile_window_shapes]
+        if windows and len(windows) != len(self.tactile_features):
             raise ValueError(
-                f"tactile sensors {list(self.tactile_features)} are float arrays ({form}): set "
-                "`tactile_value_range=[lo, hi]` (the raw range mapped to [-1, 1]; e.g. "
-                "`--policy.tactile_value_range=[0,1.5]` for depth in mm), or one pair per channel."
+                f"tactile sensors {windows} are windows (a leading time axis) and "
+                f"{[k for k in self.tactile_features if k not in windows]} are not: train on one kind."
+            )
+        if windows and self.reference_mode == "image":
+            raise ValueError(
+                f"tactile windows {windows}: `reference_mode='image'` is not supported for windows; use "
+                "`first_frame` or `key` (a recorded reference window)."
             )
         if not self.tactile_float and self.tactile_value_range is not None:
             raise ValueError(
@@ -400,10 +556,11 @@ class CAATConfig:
                 f"all tactile sensors share one encoder and must have the same channel count; got {shapes}."
             )
         n_values = len(self.tactile_value_range or ())
-        if n_values > 2 and n_values != 2 * self.tactile_channels:
+        channels = self.tactile_sample_channels
+        if n_values > 2 and n_values != 2 * channels:
             raise ValueError(
                 f"`tactile_value_range` has {n_values} numbers: give one (lo, hi) pair, or one per channel "
-                f"({2 * self.tactile_channels} numbers for the {self.tactile_channels}-channel sensors {shapes})."
+                f"({2 * channels} numbers for the {channels}-channel sensors {shapes})."
             )
         if form in POINT_FORMS:
             self._validate_point_form(form, shapes)
@@ -446,5 +603,16 @@ class CAATConfig:
 
     @property
     def tactile_channels(self) -> int:
-        """Channel count shared by all tactile sensors (a vector's D; a marker set's 2 or 3)."""
+        """Channel count shared by all tactile sensors (a vector's D; a marker set's 2 or 3; twice a window's
+        sample channels)."""
         return self._channels(tuple(next(iter(self.tactile_features.values())).shape))
+
+    @property
+    def tactile_windowed(self) -> bool:
+        """True when the tactile sensors are windows (a leading time axis per frame)."""
+        return any(k in self.tactile_window_shapes for k in self.tactile_sensor_keys)
+
+    @property
+    def tactile_sample_channels(self) -> int:
+        """Channels of one recorded sample: `tactile_channels`, half of it for windows (latest + change)."""
+        return self.tactile_channels // 2 if self.tactile_windowed else self.tactile_channels

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import deque
 from pathlib import Path
 
 import torch
@@ -34,9 +35,12 @@ class ContactDetector(nn.Module):
 
     def forward(self, tactile: Tensor, reference: Tensor) -> Tensor:
         """(..., C, H, W) current and reference frames -> (...) contact logits."""
-        lead = tactile.shape[:-3]
-        diff = (tactile - reference).abs().reshape(-1, *tactile.shape[-3:])
-        feats = self.features(diff)
+        return self.difference_logits((tactile - reference).abs())
+
+    def difference_logits(self, diff: Tensor) -> Tensor:
+        """(..., C, H, W) |T_t - T_ref| -> (...) contact logits."""
+        lead = diff.shape[:-3]
+        feats = self.features(diff.reshape(-1, *diff.shape[-3:]))
         pooled = torch.cat([feats.mean(dim=(-2, -1)), feats.amax(dim=(-2, -1))], dim=-1)
         return self.head(pooled).reshape(lead)
 
@@ -63,6 +67,45 @@ def contact_loss_and_accuracy(
     loss = F.binary_cross_entropy_with_logits(frame_logits, frame_labels)
     accuracy = (contact.reshape(contact.shape[0], -1).any(dim=1) == (frame_labels > 0.5)).float().mean()
     return loss, accuracy
+
+
+def detector_contact_at_reference(
+    detector: ContactDetector, frame_shape: tuple[int, ...], threshold: float
+) -> bool:
+    """Whether the detector says "contact" (any sensor) for frames equal to their no-contact reference.
+
+    The detector reads |T_t - T_ref| only, so this is its z on every episode's first frame with first-frame
+    references (and on an untouched sensor that matches its reference): a detector stuck at "contact" shows
+    here from the first step. ``frame_shape``: (S, C, H, W) of the prepared frames.
+    """
+    param = next(detector.parameters())
+    zero = torch.zeros(1, *frame_shape, device=param.device, dtype=param.dtype)
+    with torch.no_grad():  # no frame of the batch: called past the module's hooks
+        logits = detector.difference_logits(zero)
+    return bool((torch.sigmoid(logits) > threshold).any())
+
+
+def detector_on_labelled_contact(logits: Tensor, labels: Tensor, threshold: float) -> Tensor:
+    """The detector's binary state on the labelled-contact entries of a batch: per sensor-frame when the
+    labels are per sensor, else per frame (contact on any sensor). (B, S) logits, (B, S) / (B,) labels."""
+    predicted = torch.sigmoid(logits.detach()) > threshold
+    labels = labels.reshape(labels.shape[0], -1) > 0.5
+    if labels.shape[1] == predicted.shape[1] and predicted.shape[1] > 1:
+        return predicted[labels]
+    return predicted.any(dim=1)[labels.any(dim=1)]
+
+
+class RunningRate:
+    """The fraction of True among the last ``window`` booleans seen, across training steps: a rate that stays
+    defined on steps whose batch holds none of the frames it counts."""
+
+    def __init__(self, window: int = 256):
+        self._values: deque[bool] = deque(maxlen=window)
+
+    def update(self, values: Tensor) -> float | None:
+        """Add ``values`` (bool); the rate over the window, or None before anything was seen."""
+        self._values.extend(values.reshape(-1).tolist())
+        return sum(self._values) / len(self._values) if self._values else None
 
 
 def save_contact_detector(detector: ContactDetector, path: str | Path) -> None:

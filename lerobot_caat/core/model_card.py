@@ -147,10 +147,43 @@ def _touch_section(config) -> list[str]:
         f"| Dynamic Tactile Masking | {masking} |",
         f"| Tactile encoder (`tactile_encoder={config.tactile_encoder}`) | {encoder} |",
         f"| Contact detector | {detector} |",
-        f"| Contact label key (training only) | `{config.contact_label_key}` |",
+        f"| Contact labels (training only) | {contact_labels_text(config)} |",
         "",
     ]
     return lines
+
+
+def contact_labels_text(config) -> str:
+    """Where the contact detector's training labels came from (``config.contact_label_source``, filled in
+    training), for the card's settings table."""
+    source = getattr(config, "contact_label_source", None) or {}
+    key = f"`{config.contact_label_key}`"
+    pretrained = (
+        f"the pretrained detector `{Path(config.contact_detector_path).name}` was used"
+        if config.contact_detector_path
+        else ""
+    )
+    if source.get("source") == "recorded":
+        return f"recorded in the dataset ({key})"
+    if source.get("source") == "derived":
+        text = (
+            f"derived in training from \\|T_t - T_ref\\| (the dataset has no {key}) with `lerobot-caat-label-contact`'s "
+            f"rule: {source['score']} > {source['threshold']:g}"
+        )
+        if source["score"] == "changed_fraction":
+            text += f", pixel epsilon {source['pixel_epsilon']:g}"
+        if "frame_rate" in source:
+            text += (
+                f"; contact on {source['first_frame_rate']:.1%} of the episodes' first frames and "
+                f"{source['frame_rate']:.1%} of all frames"
+            )
+        return text
+    if source.get("source") == "none":
+        if pretrained:
+            return f"none in the dataset: {pretrained}"
+        return f"none (the dataset has no {key}; `fusion={config.fusion}` does not use the detector)"
+    # A checkpoint saved before this was recorded.
+    return f"{key}" + (f"; {pretrained}" if pretrained else "")
 
 
 def _results_table(results: list[dict]) -> str:

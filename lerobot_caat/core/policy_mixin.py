@@ -19,11 +19,17 @@ from torch import Tensor
 
 from lerobot_caat.core.checkpoint_loading import building_from_checkpoint
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
-from lerobot_caat.core.contact_detector import contact_loss_and_accuracy
+from lerobot_caat.core.contact_detector import (
+    RunningRate,
+    contact_loss_and_accuracy,
+    detector_contact_at_reference,
+    detector_on_labelled_contact,
+)
 from lerobot_caat.core.input_checks import check_inputs, policy_input_specs
 from lerobot_caat.core.model_card import CARD_TAGS, caat_card_sections, find_eval_results, with_caat_sections
 from lerobot_caat.core.reference import EpisodeReference, EpisodeReferenceCache
 from lerobot_caat.core.tactile_images import batch_tactile_frame, check_tactile_frame, tactile_transform
+from lerobot_caat.core.tactile_inputs import FormedEpisodeReferenceCache, TactileInputForming
 from lerobot_caat.core.tactile_tokenizer import CAATModule, TactileTokens
 from lerobot_caat.core.weight_average import WeightAverage
 
@@ -102,6 +108,10 @@ class CAATPolicyMixin:
         self.record_attention = False
         self.last_attention: dict | None = None
         self._first_frames_checked = 0
+        # Training without recorded contact labels: the rule deriving them (built at the first such batch).
+        self._contact_label_rule = None
+        self._contact_label_source_set = False
+        self._detector_on_contact = RunningRate()
         # Built last, from the finished model's parameters.
         decay = getattr(self.config, "ema_decay", None)
         self.weight_average = None if decay is None else WeightAverage(self, decay)
@@ -149,6 +159,12 @@ class CAATPolicyMixin:
             raise KeyError(
                 f"reference_mode={self.config.reference_mode!r} needs the `caat_tactile_processor` step in the "
                 "preprocessor, but the batch did not go through it (processors from a stock checkpoint?)."
+            )
+        if TactileInputForming.from_config(self.config).active:
+            raise KeyError(
+                f"tactile sensors {self.config.tactile_sensor_keys} come from `observation.state` columns or are "
+                "windows: they need the `caat_tactile_inputs_processor` and `caat_tactile_processor` steps in the "
+                "preprocessor, but the batch did not go through them (use the policy's own preprocessor)."
             )
         if not getattr(self, "_warned_unprepared", False):
             logger.warning(
@@ -213,7 +229,104 @@ class CAATPolicyMixin:
         else:
             reference, from_episode = self._episode_reference.get(tactile), True
         labels = batch.get(config.contact_label_key)
+        if self.training:
+            labels = self._training_contact_labels(labels, tactile, reference)
         return TactileInputs(tactile, reference, labels, from_episode, batch.get("index"))
+
+    # ------------------------------------------------------------------------------------------
+    # Contact labels in training: recorded, or derived from |T_t - T_ref|
+    # ------------------------------------------------------------------------------------------
+    def _derives_contact_labels(self) -> bool:
+        """Whether a training batch without labels needs them derived: fusion='caat' (whose gammas follow the
+        detector) without a pretrained detector."""
+        return self.config.fusion == "caat" and not self.config.contact_detector_path
+
+    def _training_contact_labels(
+        self, labels: Tensor | None, tactile: Tensor, reference: Tensor
+    ) -> Tensor | None:
+        """The batch's recorded labels; else, for fusion='caat' without a pretrained detector, labels derived
+        with `lerobot-caat-label-contact`'s rule from the batch's own T_t and T_ref (refused with
+        ``derive_contact_labels=false``). Records where they came from in ``config.contact_label_source``."""
+        from lerobot_caat.datasets import contact_labels
+
+        config = self.config
+        if labels is not None or not self._derives_contact_labels():
+            if not self._contact_label_source_set:
+                key = config.contact_label_key
+                config.contact_label_source = (
+                    {"source": "recorded", "key": key} if labels is not None else {"source": "none"}
+                )
+                self._contact_label_source_set = True
+            return labels
+        if not config.derive_contact_labels:
+            raise contact_labels.label_free_training_error(config.contact_label_key)
+        if self._contact_label_rule is None:
+            self._contact_label_rule = contact_labels.ContactLabelRule.for_policy(config)
+            self._survey_derived_labels()
+        return self._contact_label_rule.labels(tactile, reference, config.tactile_normalization)
+
+    def _survey_derived_labels(self) -> None:
+        """Score the derived labels once on a few of the training dataset's frames (each episode's first frame,
+        frames spread over the dataset; through the same tactile step and references as training), log them,
+        and refuse degenerate ones (:func:`~lerobot_caat.datasets.contact_labels.check_derived_labels`)."""
+        from lerobot_caat.datasets import contact_labels
+
+        config, rule = self.config, self._contact_label_rule
+        # With first-frame references an episode's first frame is its own reference: its second is the first
+        # one the labels can tell anything about.
+        first_frame = config.reference_mode == "first_frame"
+        start_offset = 1 if first_frame else 0
+        start_name = (
+            "the second frame: the first is the reference"
+            if first_frame
+            else f"against reference_mode={config.reference_mode!r}"
+        )
+        meta = getattr(config, "_runtime_dataset_meta", None)
+        start = spread = None
+        if meta is not None:
+            start_idx, spread_idx = contact_labels.survey_indices(meta, start_offset)
+            start, spread = (self._derived_labels_at(meta, idx) for idx in (start_idx, spread_idx))
+        names = [k.rsplit(".", 1)[-1].removeprefix("tactile_") for k in config.tactile_sensor_keys]
+        logger.info(
+            contact_labels.derived_labels_message(
+                rule, config.contact_label_key, start, spread, names, start_name
+            )
+        )
+        config.contact_label_source = {
+            "source": "derived",
+            "score": rule.score,
+            "threshold": rule.threshold,
+            "pixel_epsilon": rule.score_config.pixel_epsilon,
+        }
+        if start is not None:
+            config.contact_label_source["first_frame_rate"] = contact_labels.contact_rates(start)[0]
+            config.contact_label_source["frame_rate"] = contact_labels.contact_rates(spread)[0]
+            contact_labels.check_derived_labels(start, spread, rule, config.contact_label_key)
+        self._contact_label_source_set = True
+
+    def _derived_labels_at(self, meta, indices: list[int], batch_size: int = 64) -> Tensor:
+        """(N, S) derived labels of dataset frames ``indices``, read without transforms and prepared by the
+        policy's own tactile step, as the training preprocessor does (references included)."""
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        from lerobot_caat.processor.tactile_processor import make_tactile_processor_step
+
+        step = make_tactile_processor_step(self.config)
+        dataset = LeRobotDataset(meta.repo_id, root=meta.root)
+        loader = torch.utils.data.DataLoader(
+            torch.utils.data.Subset(dataset, indices), batch_size=batch_size, shuffle=False
+        )
+        labels = []
+        checked = self._first_frames_checked  # the survey's frames are no training batches: not counted
+        for batch in loader:
+            observation = {k: v for k, v in batch.items() if k.startswith("observation.")}
+            # State-column sensors and windows are formed first, as the preprocessor does.
+            observation = step.observation(TactileInputForming.from_config(self.config)(observation))
+            batch = {**batch, **observation}
+            batch.pop(self.config.contact_label_key, None)
+            labels.append(self.gather_tactile(batch).labels.reshape(len(batch["index"]), -1).cpu())
+        self._first_frames_checked = checked
+        return torch.cat(labels) if labels else torch.zeros(0, len(self.config.tactile_sensor_keys))
 
     def _check_first_frames_are_untransformed(
         self, first: Tensor, tactile: Tensor, reference: Tensor
@@ -258,13 +371,21 @@ class CAATPolicyMixin:
                     "episode's first frame, but `config._runtime_dataset_meta` is unset (LeRobot's make_policy "
                     "sets it). Set it, or record a reference key and use reference_mode='key'."
                 )
-            self._reference_cache = EpisodeReferenceCache(
+            forming = TactileInputForming.from_config(self.config)
+            # State-column sensors and windows: first frames are formed like the preprocessor forms batches.
+            cache, extra = (
+                (FormedEpisodeReferenceCache, {"forming": forming})
+                if forming.active
+                else (EpisodeReferenceCache, {})
+            )
+            self._reference_cache = cache(
                 meta,
                 self.config.tactile_sensor_keys,
                 tactile_transform(self.config),
                 form=self.config.tactile_form,
                 keys_2d=self.config.tactile_keys_2d,
                 contact_label_key=self.config.contact_label_key,
+                **extra,
             )
         reference = self._reference_cache(episode_index, tactile.device).to(tactile.dtype)
         # With an observation history (B, T, S, C, H, W) the one reference serves every step.
@@ -339,8 +460,26 @@ class CAATPolicyMixin:
             "contact_rate": tokens.contact.float().mean().item(),
             "tactile_keep_ratio": tokens.keep.float().mean().item(),
         }
+        if self.training:
+            # The detector's z on a frame equal to its reference (every episode's first frame with first-frame
+            # references), and over the last labelled-contact frames: a detector that never switches shows.
+            config = self.config
+            sensors = len(config.tactile_sensor_keys)
+            frame_shape = (sensors, config.tactile_channels, *config.tactile_frame_size)
+            metrics["contact_rate_first_frame"] = float(
+                detector_contact_at_reference(
+                    self.model.caat.contact_detector, frame_shape, config.contact_threshold
+                )
+            )
         if labels is None:
             return None, metrics
+        if self.training:
+            on_contact = detector_on_labelled_contact(
+                tokens.contact_logits, labels.to(tokens.contact_logits.device), self.config.contact_threshold
+            )
+            rate = self._detector_on_contact.update(on_contact.cpu())
+            if rate is not None:
+                metrics["contact_rate_labelled_contact"] = rate
         loss, accuracy = contact_loss_and_accuracy(
             tokens.contact_logits,
             labels.to(tokens.contact_logits.device),

@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
+from lerobot_caat.core.tactile_windows import window_value_range
+
 
 def check_tactile_frame(
     key: str, frame: Tensor, channels: int | None = None, check_finite: bool = True
@@ -97,10 +99,22 @@ def _range_bounds(value_range: tuple[float, ...], frame: Tensor) -> tuple[float 
 
 
 def tactile_value_range(config) -> tuple[float, ...] | None:
-    """The range map of a CAAT config's float sensors, (lo, hi) or per channel; None for image sensors."""
+    """The range map of a CAAT config's float sensors, (lo, hi) or per channel (a window's frame: its samples'
+    range, then its change's, :func:`~lerobot_caat.core.tactile_windows.window_value_range`); None for image
+    sensors."""
     if not config.tactile_float:
         return None
-    return tuple(float(v) for v in config.tactile_value_range)
+    if config.tactile_value_range is None:
+        raise ValueError(
+            f"tactile sensors {list(config.tactile_features)} are float arrays ({config.tactile_form}) and have no "
+            "`tactile_value_range`: it defaults to the training dataset's min / max when the processors are made "
+            "with the dataset's stats; without them, set `tactile_value_range=[lo, hi]` (the raw range mapped to "
+            "[-1, 1]; e.g. `--policy.tactile_value_range=[0,1.5]` for depth in mm), or one pair per channel."
+        )
+    values = tuple(float(v) for v in config.tactile_value_range)
+    if config.tactile_windowed:
+        return window_value_range(values, config.tactile_sample_channels)
+    return values
 
 
 def tactile_transform(config) -> Callable[[Tensor], Tensor]:

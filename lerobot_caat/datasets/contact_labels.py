@@ -14,6 +14,10 @@ mean_abs``) is offered for comparison: it adds noise over the whole gel and dilu
 
 :func:`write_labelled_dataset` copies a LeRobotDataset v3 to a new root and adds (or replaces) the label
 column in its data files, its feature spec and its statistics; the source is only read.
+
+Training without recorded labels uses the same rule (:class:`ContactLabelRule`) on the frames the policy
+already has: :func:`score_from_difference` is the one score both paths compute, and
+:func:`survey_indices` picks the frames a policy scores once to report (and check) its derived labels.
 """
 
 import json
@@ -33,6 +37,24 @@ from lerobot_caat.pretrain.data import dataset_tactile_keys
 SCORES = ("changed_fraction", "mean_abs")
 # Written into the new dataset: how its labels were made.
 LABEL_RECORD = "meta/caat_label_contact.json"
+# The command (what errors and logs tell users to run).
+LABEL_COMMAND = "lerobot-caat-label-contact"
+
+# Chosen by benchmarks/choose_contact_threshold.py on the suite (docs/contact_labels.md): the middle of the
+# widest gap between out-of-contact and in-contact scores on the training episodes of the collected demos,
+# rounded: contact when more than 1/8 of the gel changed.
+DEFAULT_THRESHOLD = 0.125
+# (form, score) -> the default threshold, chosen the same way on the suite's collections (docs/contact_labels.md;
+# float sensors on the taxel-form collection). A pair without one needs an explicit threshold.
+DEFAULT_THRESHOLDS: dict[tuple[str, str], float] = {
+    ("image", "changed_fraction"): DEFAULT_THRESHOLD,
+    # Taxel arrays: the same gap as the images.
+    ("taxels", "changed_fraction"): DEFAULT_THRESHOLD,
+    # Point sets (markers, point forces): the same, measured on the taxel arrays scored as sets of points.
+    ("markers", "changed_fraction"): DEFAULT_THRESHOLD,
+    # The pad wrenches, mean |w - w_ref| in fractions of the value range: the middle of their gap.
+    ("vector", "mean_abs"): 0.008,
+}
 
 
 @dataclass
@@ -65,17 +87,128 @@ def score_for(cfg: ContactScoreConfig, form: str) -> str:
     return cfg.score or ("mean_abs" if form == "vector" else "changed_fraction")
 
 
+def default_threshold(form: str, score: str, setting: str = "--threshold") -> float:
+    """The rule's threshold for sensors of ``form`` scored by ``score`` when ``setting`` is not given."""
+    if (form, score) not in DEFAULT_THRESHOLDS:
+        raise ValueError(
+            f"no default `{setting}` for {form} sensors with score={score} (none was chosen on the suite; "
+            f"defaults exist for {sorted(DEFAULT_THRESHOLDS)}): pass one, and check it with "
+            f"`{LABEL_COMMAND} --evaluate_against=<key>` on a labelled subset."
+        )
+    return DEFAULT_THRESHOLDS[(form, score)]
+
+
+def score_from_difference(diff: Tensor, cfg: ContactScoreConfig, form: str) -> Tensor:
+    """(..., C, H, W) |T_t - T_ref| (in [0, 1] units; fractions of the value range for float forms), at the
+    size the frames are scored at -> (...) scores: the rule's one computation."""
+    per_pixel = diff.mean(dim=-3)
+    if score_for(cfg, form) == "mean_abs":
+        return per_pixel.mean(dim=(-2, -1))
+    return (per_pixel > cfg.pixel_epsilon).float().mean(dim=(-2, -1))
+
+
 def contact_score(frames: Tensor, reference: Tensor, cfg: ContactScoreConfig, form: str = "image") -> Tensor:
     """(..., C, H, W) frames and references -> (...) scores. Images: uint8 or float in [0, 1]; float forms
     (``form`` "taxels", "markers", "vector"): raw values laid out as frames, mapped by the value range."""
     size = tuple(frames.shape[-2:]) if form in POINT_FORMS else tuple(cfg.tactile_image_size)
     value_range = None if form == "image" else tuple(float(v) for v in cfg.tactile_value_range)
     prepare = lambda x: prepare_tactile(x, size, "none", value_range)  # noqa: E731
-    diff = (prepare(frames) - prepare(reference)).abs()
-    per_pixel = diff.mean(dim=-3)
-    if score_for(cfg, form) == "mean_abs":
-        return per_pixel.mean(dim=(-2, -1))
-    return (per_pixel > cfg.pixel_epsilon).float().mean(dim=(-2, -1))
+    return score_from_difference((prepare(frames) - prepare(reference)).abs(), cfg, form)
+
+
+@dataclass
+class ContactLabelRule:
+    """`lerobot-caat-label-contact`'s rule: contact where the score of |T_t - T_ref| exceeds ``threshold``."""
+
+    score_config: ContactScoreConfig
+    # The sensors' form: "image", "taxels", "markers" or "vector".
+    form: str
+    threshold: float
+
+    @classmethod
+    def for_policy(cls, config) -> "ContactLabelRule":
+        """The rule on a CAAT policy's tactile frames: its frame size and value range, the threshold and
+        pixel epsilon of its ``derived_contact_*`` settings (None: the command's default for the form)."""
+        score_config = ContactScoreConfig(
+            pixel_epsilon=config.derived_contact_pixel_epsilon,
+            tactile_image_size=tuple(config.tactile_image_size),
+            tactile_value_range=list(config.tactile_value_range) if config.tactile_float else None,
+        )
+        score_config.validate()
+        form = config.tactile_form
+        threshold = config.derived_contact_threshold
+        if threshold is None:
+            threshold = default_threshold(
+                form, score_for(score_config, form), "--policy.derived_contact_threshold"
+            )
+        return cls(score_config, form, float(threshold))
+
+    @property
+    def score(self) -> str:
+        return score_for(self.score_config, self.form)
+
+    def describe(self) -> str:
+        return f"{self.score} > {self.threshold:g}" + (
+            f", pixel epsilon {self.score_config.pixel_epsilon:g}" if self.score == "changed_fraction" else ""
+        )
+
+    def labels(self, tactile: Tensor, reference: Tensor, normalization: str) -> Tensor:
+        """(..., S, C, H, W) frames and references as the policy's tactile transform prepared them (already
+        at the scored size) -> (..., S) float32 labels, 1 = contact."""
+        diff = (tactile.float() - reference.float()).abs()
+        if normalization == "symmetric":  # the transform's [0, 1] -> [-1, 1] doubles every difference
+            diff = diff / 2.0
+        return (score_from_difference(diff, self.score_config, self.form) > self.threshold).float()
+
+
+def survey_indices(
+    meta, start_offset: int, max_episodes: int = 64, max_frames: int = 256
+) -> tuple[list[int], list[int]]:
+    """Dataset indices a policy scores once to report its derived labels: each (evenly spaced, at most
+    ``max_episodes``) episode's frame ``start_offset`` (or its last frame), and ``max_frames`` frames evenly
+    spaced over the dataset."""
+    starts = np.asarray(meta.episodes["dataset_from_index"], dtype=np.int64)
+    stops = np.asarray(meta.episodes["dataset_to_index"], dtype=np.int64)
+    n_ep = len(starts)
+    chosen = np.unique(np.linspace(0, n_ep - 1, min(n_ep, max_episodes)).round().astype(np.int64))
+    at_start = np.minimum(starts[chosen] + start_offset, stops[chosen] - 1)
+    total = int(stops.max()) if n_ep else 0
+    spread = np.unique(np.linspace(0, total - 1, min(total, max_frames)).round().astype(np.int64))
+    return at_start.tolist(), spread.tolist()
+
+
+# More than this fraction of episodes starting in contact: the derived labels see noise (or a touched
+# reference) as contact.
+DEGENERATE_START_RATE = 0.5
+
+
+def check_derived_labels(
+    start_labels: Tensor, spread_labels: Tensor, rule: ContactLabelRule, label_key: str
+) -> None:
+    """Refuse derived labels that cannot teach the detector when to switch: contact on most episodes' first
+    frames, or nowhere. (N, S) labels of the surveyed frames (:func:`survey_indices`)."""
+    start = start_labels.reshape(len(start_labels), -1).amax(dim=1)
+    spread = spread_labels.reshape(len(spread_labels), -1).amax(dim=1)
+    fix = (
+        f"If the episodes really start in contact, or to use other labels, write them into the dataset with "
+        f"`{LABEL_COMMAND}` (check them there with `--evaluate_against` on a labelled subset) and train on "
+        f"`{label_key}`."
+    )
+    if len(start) and float(start.mean()) > DEGENERATE_START_RATE:
+        raise ValueError(
+            f"contact labels derived from |T_t - T_ref| ({rule.describe()}) are degenerate: contact on "
+            f"{float(start.mean()):.0%} of the episodes' first frames ({len(start)} surveyed), where the "
+            "sensors should be untouched. The threshold is below this sensor's noise (video compression "
+            "adds some) or the no-contact reference does not fit: raise `--policy.derived_contact_threshold` "
+            "(or `--policy.derived_contact_pixel_epsilon`), or fix `--policy.reference_mode`. " + fix
+        )
+    if not bool(start.any()) and not bool(spread.any()):
+        raise ValueError(
+            f"contact labels derived from |T_t - T_ref| ({rule.describe()}) are degenerate: no contact on any of "
+            f"the {len(start) + len(spread)} surveyed frames, so the detector would learn 'never in contact'. "
+            "The contacts change the sensor less than the threshold: lower "
+            "`--policy.derived_contact_threshold` (or `--policy.derived_contact_pixel_epsilon`). " + fix
+        )
 
 
 def sensor_form(meta, keys: list[str], cfg: ContactScoreConfig) -> str:
@@ -336,3 +469,53 @@ def write_labelled_dataset(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Training without recorded labels (what a policy says about its derived labels)
+# ---------------------------------------------------------------------------------------------------------
+def label_free_training_error(label_key: str) -> ValueError:
+    """The error of ``derive_contact_labels=false`` on a dataset without labels."""
+    return ValueError(
+        f"the training batches have no contact label `{label_key}`, and `--policy.derive_contact_labels=false` "
+        "refuses to derive them from |T_t - T_ref|: fusion='caat' would train a contact detector that never "
+        f"gets a gradient. Write labels into a new dataset with `{LABEL_COMMAND} --dataset.repo_id=<id> "
+        "--dataset.root=<root> --output.repo_id=<id>_labelled --output.root=<root>_labelled` and train on it, "
+        "give a pretrained detector (`--policy.contact_detector_path=... --policy.freeze_contact_detector=true`), "
+        f"or name the dataset's label with `--policy.contact_label_key`."
+    )
+
+
+def contact_rates(labels: Tensor) -> tuple[float, list[float]]:
+    """(N, S) labels -> (rate of frames in contact on any sensor, per-sensor rates); NaN when N = 0."""
+    if not len(labels):
+        return float("nan"), []
+    flat = labels.reshape(len(labels), -1).float()
+    return float(flat.amax(dim=1).mean()), flat.mean(dim=0).tolist()
+
+
+def derived_labels_message(
+    rule: ContactLabelRule,
+    label_key: str,
+    start_labels: Tensor | None,
+    spread_labels: Tensor | None,
+    sensor_names: list[str],
+    start_frame: str,
+) -> str:
+    """The one log line saying that training derives its labels, with the surveyed contact rates."""
+    text = (
+        f"Contact labels: the training data has no `{label_key}`, so fusion='caat' trains its contact detector "
+        f"on labels derived per frame from |T_t - T_ref| with `{LABEL_COMMAND}`'s rule ({rule.describe()}; "
+        "`--policy.derived_contact_threshold`)."
+    )
+    if start_labels is None or spread_labels is None:
+        return text + " (No training dataset to survey: `config._runtime_dataset_meta` is unset.)"
+    start, _ = contact_rates(start_labels)
+    overall, per_sensor = contact_rates(spread_labels)
+    sensors = ", ".join(f"{n} {r:.1%}" for n, r in zip(sensor_names, per_sensor, strict=False))
+    return (
+        f"{text} Derived contact rate: {start:.1%} of the episodes' first frames ({start_frame}; "
+        f"{len(start_labels)} episodes), {overall:.1%} of all frames ({len(spread_labels)} frames evenly spaced; "
+        f"per sensor: {sensors}). `{LABEL_COMMAND}` writes recorded labels instead; "
+        "`--policy.derive_contact_labels=false` refuses to train without them."
+    )

@@ -1,23 +1,28 @@
 """Convert UniVTAC episode HDF5 files (one file per episode) to a LeRobotDataset v3.
 
-The layout read by default (every path is a template, remappable with ``--paths.*``)::
+Two layouts are read, detected per file and per sensor (see ``docs/univtac.md``):
 
-    observation/{camera}/rgb               (T, H, W, 3) uint8   camera = head, wrist
-    tactile/{sensor}_tactile/rgb           (T, H, W, 3) uint8   sensor = left, right
-    tactile/{sensor}_tactile/depth         (T, H, W)    float   taxel-style depth map
-    tactile/{sensor}_tactile/press_depth   (T,) | (T, 1) | (T, H, W) float: how far the gel is pressed in
-    tactile/{sensor}_tactile/marker        (T, N, 2|3)  float   marker displacements
-    embodiment/joint                       (T, J)       float   joint positions
-    embodiment/ee                          (T, E)       float   end-effector pose
+- the **released** files (``<task>/clean/<seed>.hdf5``): tactile groups ``tactile/{left,right}_gsmini``,
+  ``depth`` = the gel camera's raw distance in mm (lower = closer), no ``press_depth``;
+- the **current writer**'s files: groups ``tactile/{left,right}_tactile``, plus ``press_depth`` (mm of gel
+  indentation, 0 = no press).
 
-Images may also be stored encoded, one PNG/JPEG byte string per frame (``(T,)`` of bytes); they are
-decoded with OpenCV and kept in the channel order they were encoded from.
+Both share the rest (UniVTAC's ``HDF5Handler.dict_to_hdf5``)::
 
-What is written (see ``docs/univtac.md``): cameras as ``observation.images.<camera>``, tactile RGB as
-``observation.images.tactile_<sensor>``, optionally ``observation.tactile.<sensor>_depth`` (H, W) and
-``observation.tactile.<sensor>_marker`` (N, D) float32, ``observation.state`` (the ``paths.state``
-arrays concatenated), ``action`` (``action_source``), ``observation.contact`` (S,) float32 =
-``max(press_depth) > contact_depth_threshold`` per sensor.
+    observation/{camera}/rgb       (T,) S<n>            one JPEG per frame (cameras head, wrist)
+    tactile/<group>/rgb            (T,) S<n>            one JPEG per frame (plain gel image)
+    tactile/<group>/rgb_marker     (T,) S<n>            one JPEG per frame (gel image with markers)
+    tactile/<group>/depth          (T, H, W) float32    camera distance, mm
+    tactile/<group>/press_depth    (T, H, W) float32    indentation, mm (current writer only)
+    tactile/<group>/marker         (T, 2, N, 2) float32 [initial, current] marker positions
+    embodiment/joint               (T, 9) float32       7 arm joints + 2 finger joints
+    embodiment/ee                  (T, 7) float32
+
+No HDF5 attributes are written, so the frame rate and the task come from ``--fps`` / ``--task`` (or from
+root attributes of files written by other tools). What is written: cameras as ``observation.images.<camera>``,
+the tactile image as ``observation.images.tactile_<sensor>``, optionally
+``observation.tactile.<sensor>_depth`` (H, W) and ``observation.tactile.<sensor>_marker`` (N, D)
+displacements (current - initial), ``observation.state``, ``action`` and ``observation.contact`` (S,).
 """
 
 import glob
@@ -35,9 +40,13 @@ logger = logging.getLogger(__name__)
 
 # Written into the dataset: the settings and what the import found.
 IMPORT_RECORD = "meta/caat_import.json"
+REFERENCE_DIR = "meta/tactile_reference"
 NEXT_JOINT = "next_joint"
-DEFAULT_FPS = 20
-# Root-group attributes tried, in order, for the task string and the frame rate when no flag gives them.
+TACTILE_IMAGES = ("rgb_marker", "rgb")
+# Where a sensor's contact label came from: the current writer's indentation map, or the released depth.
+FROM_PRESS_DEPTH, FROM_DEPTH = "press_depth", "depth"
+# Root attributes tried, in order, for the task string and the frame rate when no flag gives them. UniVTAC's
+# writer stores none; other tools may.
 TASK_ATTRIBUTES = ("task", "instruction", "language_instruction", "task_name")
 FPS_ATTRIBUTES = ("fps", "control_freq", "frequency")
 
@@ -50,17 +59,13 @@ class UniVTACPaths:
     cameras: list[str] = field(default_factory=lambda: ["head", "wrist"])
     # Tactile sensor names: each becomes `observation.images.tactile_<sensor>`.
     sensors: list[str] = field(default_factory=lambda: ["left", "right"])
-    # (T, H, W, 3) uint8 RGB frames of a camera.
+    # (T,) encoded or (T, H, W, 3) uint8 RGB frames of a camera.
     camera_rgb: str = "observation/{camera}/rgb"
-    # (T, H, W, 3) uint8 tactile RGB frames of a sensor.
-    tactile_rgb: str = "tactile/{sensor}_tactile/rgb"
-    # (T, H, W) float depth map of a sensor (read with `include_depth`).
-    tactile_depth: str = "tactile/{sensor}_tactile/depth"
-    # (T,), (T, 1) or (T, H, W) press depth of a sensor: the contact label's source.
-    tactile_press_depth: str = "tactile/{sensor}_tactile/press_depth"
-    # (T, N, 2) or (T, N, 3) float marker displacements of a sensor (read with `include_marker`).
-    tactile_marker: str = "tactile/{sensor}_tactile/marker"
-    # (T, D) float arrays concatenated, in order, into `observation.state`.
+    # The group of a sensor's arrays, tried in order: the released files' name, then the current writer's.
+    tactile_groups: list[str] = field(
+        default_factory=lambda: ["tactile/{sensor}_gsmini", "tactile/{sensor}_tactile"]
+    )
+    # (T, D) arrays concatenated, in order, into `observation.state`.
     state: list[str] = field(default_factory=lambda: ["embodiment/joint"])
     # (T, J) joint positions: `action_source=next_joint` makes the action from them.
     joint: str = "embodiment/joint"
@@ -74,25 +79,30 @@ class UniVTACImportOptions:
     input: str = ""
     # HDF5 paths inside each file.
     paths: UniVTACPaths = field(default_factory=UniVTACPaths)
+    # Which gel image becomes `observation.images.tactile_<sensor>`: "rgb_marker" (with markers, what
+    # UniVTAC's own ACT / pi0 readers train on) or "rgb" (plain).
+    tactile_image: str = "rgb_marker"
     # "next_joint": action_t = joint_{t+1} (the last frame repeats its own joints), i.e. absolute joint
-    # targets; or an HDF5 path of a (T, A) array recorded in the files.
+    # targets, as UniVTAC's readers pair them; or an HDF5 path of a (T, A) array recorded in the files.
     action_source: str = NEXT_JOINT
-    # Contact label: max press depth of a sensor (in the file's unit) above this. The default is "pressed at
-    # all" (0.1 mm if the files store metres, 0.1 um if millimetres): simulated press depth is exactly 0
-    # off contact.
+    # Keep only the first N columns of `paths.joint`, in the state and in next_joint actions. 8 = UniVTAC's
+    # readers and its `take_action(qpos)`: 7 arm joints + the first finger (the second mirrors it). None: all.
+    joint_dims: int | None = None
+    # Current-writer files: a sensor is in contact when its largest `press_depth` (mm) exceeds this.
     contact_depth_threshold: float = 1e-4
-    # Also write `observation.tactile.<sensor>_depth` (H, W) float32 maps.
+    # Released files (no `press_depth`): a sensor is in contact when its smallest `depth` (mm) is below this.
+    # 28.0 = UniVTAC's GelSight Mini contact bound (gel surface at 28.3 mm); see docs/univtac.md.
+    depth_contact_below: float = 28.0
+    # Also write `observation.tactile.<sensor>_depth` (H, W) float32 depth maps (mm).
     include_depth: bool = False
-    # Also write `observation.tactile.<sensor>_marker` (N, D) float32 marker displacements.
+    # Also write `observation.tactile.<sensor>_marker` (N, D) float32 displacements (current - initial).
     include_marker: bool = False
-    # Task string of every episode. None: the file's root attribute (task, instruction, ...), else the
-    # name of the folder that holds the file.
+    # Task string of every episode. None: the file's root attribute (task, instruction, ...); an error
+    # when a file has none (UniVTAC's files have none).
     task: str | None = None
-    # Frames per second. None: the file's `fps`/`control_freq` attribute, else 20 (see docs/univtac.md).
+    # Frames per second. None: the file's `fps`/`control_freq`/`frequency` attribute; an error when a file
+    # has none (UniVTAC's files have none; they are saved at 60 Hz).
     fps: int | None = None
-    # Largest press depth a frame may have to be saved as a sensor's no-contact reference image.
-    # None: `contact_depth_threshold` (any frame labelled "no contact").
-    reference_max_press_depth: float | None = None
 
 
 def natural_key(path: Path) -> list:
@@ -116,17 +126,20 @@ def find_episode_files(pattern: str) -> list[Path]:
     return sorted(files, key=natural_key)
 
 
-def _read(h5, file: Path, path: str, what: str) -> np.ndarray:
+def _read(h5, file: Path, path: str, what: str, fix: str = "remap it with the matching `--paths.*` flag"):
     if path not in h5:
         raise KeyError(
-            f"{file}: HDF5 path {path!r} not found (expected {what}). Remap it with the matching "
-            "`--paths.*` flag (see `lerobot-caat-import-univtac --help`)."
+            f"{file}: HDF5 path {path!r} not found (expected {what}): {fix} "
+            "(see `lerobot-caat-import-univtac --help`)."
         )
     return h5[path][()]
 
 
 def _decode_images(arr: np.ndarray, file: Path, path: str) -> np.ndarray:
-    """(T, H, W, 3) uint8 frames from raw uint8/float arrays or per-frame encoded PNG/JPEG bytes."""
+    """(T, H, W, 3) uint8 frames from raw uint8/float arrays or per-frame encoded PNG/JPEG bytes.
+
+    Encoded frames are decoded with OpenCV and kept in the order they were encoded from: UniVTAC encodes
+    its RGB frames with ``cv2.imencode`` and trains on ``cv2.imdecode``'s output, so that output is RGB."""
     if arr.dtype.kind in ("S", "O", "V") or (arr.ndim == 2 and arr.dtype == np.uint8):
         import cv2
 
@@ -150,7 +163,7 @@ def _decode_images(arr: np.ndarray, file: Path, path: str) -> np.ndarray:
     return arr
 
 
-def _frames_check(arr: np.ndarray, n: int | None, file: Path, path: str) -> int:
+def _frames_check(arr: Any, n: int | None, file: Path, path: str) -> int:
     if n is not None and arr.shape[0] != n:
         raise ValueError(
             f"{file}: {path!r} has {arr.shape[0]} frames, expected {n} (the length of the episode's "
@@ -159,59 +172,151 @@ def _frames_check(arr: np.ndarray, n: int | None, file: Path, path: str) -> int:
     return arr.shape[0]
 
 
+def _tactile_group(h5, file: Path, sensor: str, paths: UniVTACPaths) -> str:
+    tried = [g.format(sensor=sensor) for g in paths.tactile_groups]
+    for group in tried:
+        if group in h5:
+            return group
+    present = sorted(h5["tactile"].keys()) if "tactile" in h5 else []
+    raise KeyError(
+        f"{file}: no tactile group for sensor {sensor!r}: tried {tried} (released files: '<sensor>_gsmini', "
+        f"UniVTAC's current writer: '<sensor>_tactile'); the file has {present} under 'tactile/'. Remap with "
+        "`--paths.tactile_groups` or `--paths.sensors`."
+    )
+
+
+def _finite_depth(depth: np.ndarray) -> np.ndarray:
+    """Depth maps with non-finite pixels (nothing seen) set to the largest finite value (the far plane)."""
+    depth = depth.astype(np.float32)
+    bad = ~np.isfinite(depth)
+    if bad.any():
+        depth[bad] = depth[~bad].max() if (~bad).any() else 0.0
+    return depth
+
+
+def _per_frame(dataset, reduce: str) -> np.ndarray:
+    """Per-frame min ("min") or max ("max") of a (T, ...) HDF5 dataset, read a block of frames at a time (a
+    released depth map is 300 KB a frame). Non-finite pixels (nothing seen) count as far / unpressed."""
+    out = np.empty(dataset.shape[0], np.float64)
+    for start in range(0, dataset.shape[0], 64):
+        block = dataset[start : start + 64].astype(np.float64).reshape(-1, int(np.prod(dataset.shape[1:])))
+        if reduce == "min":
+            out[start : start + len(block)] = np.where(np.isfinite(block), block, np.inf).min(axis=1)
+        else:
+            out[start : start + len(block)] = np.where(np.isfinite(block), block, 0.0).max(axis=1)
+    return out
+
+
+def _read_sensor(
+    h5, file: Path, s: str, opts: UniVTACImportOptions, ep: dict[str, Any], n: int | None
+) -> int:
+    """One tactile sensor's image, contact label (and its source) and optional depth / marker fields."""
+    group = _tactile_group(h5, file, s, opts.paths)
+    ep["groups"][s] = group
+    path = f"{group}/{opts.tactile_image}"
+    ep[f"rgb/{s}"] = _decode_images(
+        _read(
+            h5,
+            file,
+            path,
+            "(T,) encoded tactile images",
+            fix=f"choose another with `--tactile_image` (one of {list(TACTILE_IMAGES)})",
+        ),
+        file,
+        path,
+    )
+    n = _frames_check(ep[f"rgb/{s}"], n, file, path)
+    has_depth = f"{group}/depth" in h5
+    if has_depth:
+        shape = h5[f"{group}/depth"].shape
+        if len(shape) != 3 and not (len(shape) == 4 and shape[-1] == 1):
+            raise ValueError(f"{file}: '{group}/depth' has shape {shape}, expected (T, H, W).")
+        n = _frames_check(h5[f"{group}/depth"], n, file, f"{group}/depth")
+    if f"{group}/press_depth" in h5:
+        # Current writer: indentation in mm, 0 where the gel is not pressed.
+        n = _frames_check(h5[f"{group}/press_depth"], n, file, f"{group}/press_depth")
+        press = _per_frame(h5[f"{group}/press_depth"], "max")
+        ep["source"][s] = FROM_PRESS_DEPTH
+        ep[f"signal/{s}"] = press
+        ep[f"contact/{s}"] = press > opts.contact_depth_threshold
+        # How far from contact a frame is (>= 0: not in contact): picks the no-contact reference frame.
+        ep[f"slack/{s}"] = opts.contact_depth_threshold - press
+    elif has_depth:
+        # Released files: the gel camera's distance to what it sees; below the contact level = pressed in.
+        near = _per_frame(h5[f"{group}/depth"], "min")
+        ep["source"][s] = FROM_DEPTH
+        ep[f"signal/{s}"] = near
+        ep[f"contact/{s}"] = near < opts.depth_contact_below
+        ep[f"slack/{s}"] = near - opts.depth_contact_below
+    else:
+        raise KeyError(
+            f"{file}: neither '{group}/press_depth' (UniVTAC's current writer) nor '{group}/depth' (its "
+            f"released files) found: no contact label for sensor {s!r}."
+        )
+    if opts.include_depth:
+        if not has_depth:
+            raise KeyError(
+                f"{file}: '{group}/depth' not found (expected (T, H, W) depth maps for --include_depth)."
+            )
+        depth = _finite_depth(h5[f"{group}/depth"][()])
+        ep[f"depth/{s}"] = depth.reshape(depth.shape[:3])
+    if opts.include_marker:
+        path = f"{group}/marker"
+        marker = _read(
+            h5,
+            file,
+            path,
+            "(T, 2, N, 2) [initial, current] marker positions",
+            fix="leave markers out with `--include_marker=false`",
+        )
+        if marker.ndim != 4 or marker.shape[1] != 2 or marker.shape[-1] not in (2, 3):
+            raise ValueError(
+                f"{file}: {path!r} has shape {marker.shape}, expected (T, 2, N, 2): [initial, current] "
+                "marker positions per frame, as UniVTAC's writer stores them."
+            )
+        n = _frames_check(marker, n, file, path)
+        marker = marker.astype(np.float32)
+        ep[f"marker/{s}"] = marker[:, 1] - marker[:, 0]
+    return n
+
+
+def _joint_columns(arr: np.ndarray, file: Path, path: str, opts: UniVTACImportOptions) -> np.ndarray:
+    if opts.joint_dims is None or path != opts.paths.joint:
+        return arr
+    if opts.joint_dims > arr.shape[1]:
+        raise ValueError(
+            f"{file}: `--joint_dims={opts.joint_dims}` but {path!r} has only {arr.shape[1]} columns."
+        )
+    return arr[:, : opts.joint_dims]
+
+
 def read_episode(file: Path, opts: UniVTACImportOptions) -> dict[str, Any]:
     """Every array the import needs from one episode file, checked; ``T`` frames each."""
     import h5py
 
     p = opts.paths
-    ep: dict[str, Any] = {"file": file}
+    ep: dict[str, Any] = {"file": file, "groups": {}, "source": {}}
     n: int | None = None
     with h5py.File(file, "r") as h5:
-        ep["attrs"] = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}
         for cam in p.cameras:
             path = p.camera_rgb.format(camera=cam)
             ep[f"cam/{cam}"] = _decode_images(_read(h5, file, path, "(T, H, W, 3) RGB"), file, path)
             n = _frames_check(ep[f"cam/{cam}"], n, file, path)
         for s in p.sensors:
-            path = p.tactile_rgb.format(sensor=s)
-            ep[f"rgb/{s}"] = _decode_images(_read(h5, file, path, "(T, H, W, 3) RGB"), file, path)
-            n = _frames_check(ep[f"rgb/{s}"], n, file, path)
-            path = p.tactile_press_depth.format(sensor=s)
-            press = _read(h5, file, path, "(T,), (T, 1) or (T, H, W) press depth").astype(np.float64)
-            n = _frames_check(press, n, file, path)
-            # One number per frame: the deepest press anywhere on the gel.
-            ep[f"press/{s}"] = press.reshape(press.shape[0], -1).max(axis=1) if press.ndim > 1 else press
-            if opts.include_depth:
-                path = p.tactile_depth.format(sensor=s)
-                depth = _read(h5, file, path, "(T, H, W) depth map")
-                if depth.ndim == 4 and depth.shape[-1] == 1:
-                    depth = depth[..., 0]
-                if depth.ndim != 3:
-                    raise ValueError(f"{file}: {path!r} has shape {depth.shape}, expected (T, H, W).")
-                n = _frames_check(depth, n, file, path)
-                ep[f"depth/{s}"] = depth.astype(np.float32)
-            if opts.include_marker:
-                path = p.tactile_marker.format(sensor=s)
-                marker = _read(h5, file, path, "(T, N, 2) or (T, N, 3) marker displacements")
-                if marker.ndim != 3 or marker.shape[-1] not in (2, 3):
-                    raise ValueError(
-                        f"{file}: {path!r} has shape {marker.shape}, expected (T, N, 2) or (T, N, 3)."
-                    )
-                n = _frames_check(marker, n, file, path)
-                ep[f"marker/{s}"] = marker.astype(np.float32)
+            n = _read_sensor(h5, file, s, opts, ep, n)
         parts = []
         for path in p.state:
             arr = _read(h5, file, path, "(T, D) state array").astype(np.float32)
             arr = arr.reshape(arr.shape[0], -1) if arr.ndim > 1 else arr[:, None]
             n = _frames_check(arr, n, file, path)
-            parts.append(arr)
+            parts.append(_joint_columns(arr, file, path, opts))
         if not parts:
             raise ValueError("`--paths.state` is empty: name at least one HDF5 array for observation.state.")
         ep["state"] = np.concatenate(parts, axis=1)
         ep["state_widths"] = [a.shape[1] for a in parts]
         if opts.action_source == NEXT_JOINT:
             joint = _read(h5, file, p.joint, "(T, J) joint positions").astype(np.float32)
-            joint = joint.reshape(joint.shape[0], -1)
+            joint = _joint_columns(joint.reshape(joint.shape[0], -1), file, p.joint, opts)
             n = _frames_check(joint, n, file, p.joint)
             # action_t = joint_{t+1}: the joint target the next frame reached; the last frame holds still.
             ep["action"] = np.concatenate([joint[1:], joint[-1:]], axis=0)
@@ -223,30 +328,44 @@ def read_episode(file: Path, opts: UniVTACImportOptions) -> dict[str, Any]:
     if not n:
         raise ValueError(f"{file}: the episode has no frames.")
     ep["length"] = n
-    ep["contact"] = np.stack(
-        [ep[f"press/{s}"] > opts.contact_depth_threshold for s in p.sensors], axis=1
-    ).astype(np.float32)
+    ep["contact"] = np.stack([ep[f"contact/{s}"] for s in p.sensors], axis=1).astype(np.float32)
     return ep
 
 
-def episode_task(ep: dict[str, Any], opts: UniVTACImportOptions) -> str:
-    """The task string: the flag, else a root attribute of the file, else its folder's name."""
+def read_attributes(file: Path) -> dict[str, Any]:
+    """The file's root attributes (UniVTAC's writer stores none)."""
+    import h5py
+
+    with h5py.File(file, "r") as h5:
+        return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}
+
+
+def episode_task(file: Path, attrs: dict[str, Any], opts: UniVTACImportOptions) -> str:
+    """The task string: the flag, else a root attribute of the file; an error naming `--task` otherwise."""
     if opts.task:
         return opts.task
     for name in TASK_ATTRIBUTES:
-        value = ep["attrs"].get(name)
+        value = attrs.get(name)
         if isinstance(value, str) and value.strip():
             return value.strip()
-    return ep["file"].parent.name.replace("_", " ")
+    raise ValueError(
+        f"{file}: no task: the file has no root attribute {list(TASK_ATTRIBUTES)} (UniVTAC's writer stores "
+        "none, and its folder names, e.g. `clean`, are not tasks). Pass --task='<the instruction>'."
+    )
 
 
-def episode_fps(ep: dict[str, Any], opts: UniVTACImportOptions) -> int:
+def episode_fps(file: Path, attrs: dict[str, Any], opts: UniVTACImportOptions) -> int:
+    """Frames per second: the flag, else a root attribute; an error naming `--fps` otherwise."""
     if opts.fps is not None:
         return opts.fps
     for name in FPS_ATTRIBUTES:
-        if name in ep["attrs"]:
-            return int(round(float(ep["attrs"][name])))
-    return DEFAULT_FPS
+        if name in attrs:
+            return int(round(float(attrs[name])))
+    raise ValueError(
+        f"{file}: no frame rate: the file has no root attribute {list(FPS_ATTRIBUTES)} (UniVTAC's writer "
+        "stores none; its demonstrations are saved at 60 Hz). Pass --fps=60 (or the rate the files were "
+        "saved at)."
+    )
 
 
 def _state_names(paths: UniVTACPaths, widths: list[int]) -> list[str]:
@@ -340,13 +459,22 @@ class ImportSummary:
     lengths: list[int] = field(default_factory=list)
     # Task string per episode.
     tasks: list[str] = field(default_factory=list)
+    # Per episode, sensor -> the HDF5 group read (`tactile/left_gsmini` in released files, ...).
+    tactile_groups: list[dict[str, str]] = field(default_factory=list)
+    # Per episode, sensor -> where its contact labels came from: "press_depth" (current writer) or "depth".
+    contact_sources: list[dict[str, str]] = field(default_factory=list)
     # Per episode, the sensors in contact at frame 0.
     contact_at_start: list[list[str]] = field(default_factory=list)
-    # Per sensor: the (episode, frame, press depth) with the smallest press depth (the reference candidate).
+    # Per episode, per sensor: the fraction of frames in contact.
+    contact_rates: list[dict[str, float]] = field(default_factory=list)
+    # Per sensor: the frame farthest from contact over all episodes (the reference candidate): episode, frame,
+    # source and value (max press depth or min depth, mm), in_contact.
     least_pressed: dict[str, dict] = field(default_factory=dict)
-    # Per sensor: the written no-contact reference image (None when no frame was unpressed).
+    # Per sensor: the written no-contact reference image (None when every frame is in contact).
     reference_images: dict[str, str | None] = field(default_factory=dict)
-    fps: int = DEFAULT_FPS
+    # Per sensor, with include_marker / include_depth: the written `.npy` references of those float fields.
+    reference_arrays: dict[str, str] = field(default_factory=dict)
+    fps: int = 0
 
     def tasks_starting_in_contact(self) -> dict[str, int]:
         """Task -> number of its episodes that start in contact (on any sensor)."""
@@ -355,6 +483,17 @@ class ImportSummary:
             if sensors:
                 out[task] = out.get(task, 0) + 1
         return out
+
+
+def _check_options(opts: UniVTACImportOptions) -> None:
+    if opts.tactile_image not in TACTILE_IMAGES:
+        raise ValueError(f"`--tactile_image={opts.tactile_image}` must be one of {list(TACTILE_IMAGES)}.")
+    if opts.contact_depth_threshold < 0:
+        raise ValueError(f"`--contact_depth_threshold={opts.contact_depth_threshold}` must be >= 0 (mm).")
+    if opts.joint_dims is not None and opts.joint_dims < 1:
+        raise ValueError(f"`--joint_dims={opts.joint_dims}` must be >= 1 (or unset for every joint column).")
+    if opts.fps is not None and opts.fps <= 0:
+        raise ValueError(f"`--fps={opts.fps}` must be > 0.")
 
 
 def import_univtac(
@@ -366,17 +505,29 @@ def import_univtac(
     overwrite: bool = False,
 ) -> ImportSummary:
     """Convert the episode files to a LeRobotDataset v3 at ``root``; returns what it found."""
+    _check_options(opts)
     files = find_episode_files(opts.input)
-    if opts.contact_depth_threshold < 0:
-        raise ValueError(f"`--contact_depth_threshold={opts.contact_depth_threshold}` must be >= 0.")
+    # Task and rate of every file first: a missing one fails before anything is written.
+    tasks, rates = [], []
+    for file in files:
+        attrs = read_attributes(file)
+        tasks.append(episode_task(file, attrs, opts))
+        rates.append(episode_fps(file, attrs, opts))
+    other = next((i for i, r in enumerate(rates) if r != rates[0]), None)
+    if other is not None:
+        raise ValueError(
+            f"{files[0]} records {rates[0]} fps but {files[other]} records {rates[other]}: one dataset has "
+            "one fps; import them separately, or pass --fps."
+        )
     if root.exists():
         if not overwrite:
             raise FileExistsError(
-                f"{root} already exists: choose another --dataset.root, or pass --overwrite=true to replace it."
+                f"{root} already exists: choose another --dataset.root, or pass --overwrite=true to "
+                "replace it."
             )
         shutil.rmtree(root)
     try:
-        return _import(opts, files, repo_id, root, video, image_writer_threads)
+        return _import(opts, files, tasks, rates[0], repo_id, root, video, image_writer_threads)
     except BaseException:
         # A half-written dataset would make the re-run refuse the root: remove what this run created.
         shutil.rmtree(root, ignore_errors=True)
@@ -386,28 +537,31 @@ def import_univtac(
 def _import(
     opts: UniVTACImportOptions,
     files: list[Path],
+    tasks: list[str],
+    fps: int,
     repo_id: str,
     root: Path,
     video: bool,
     image_writer_threads: int,
 ) -> ImportSummary:
-    import cv2
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
-    summary = ImportSummary()
+    summary = ImportSummary(fps=fps)
+    sensors = opts.paths.sensors
     ds = None
     features: dict[str, dict] = {}
-    best: dict[str, tuple[float, np.ndarray]] = {}
-    for e, file in enumerate(tqdm(files, desc="importing UniVTAC episodes", unit="ep")):
+    # Per sensor, its frame farthest from contact: (slack, rgb, depth frame | None, marker shape | None).
+    best: dict[str, tuple] = {}
+    for e, (file, task) in enumerate(
+        zip(tqdm(files, desc="importing UniVTAC episodes", unit="ep"), tasks, strict=True)
+    ):
         ep = read_episode(file, opts)
-        task = episode_task(ep, opts)
         if ds is None:
-            summary.fps = episode_fps(ep, opts)
             features = dataset_features(ep, opts, video)
             ds = LeRobotDataset.create(
                 repo_id=repo_id,
-                fps=summary.fps,
+                fps=fps,
                 features=features,
                 root=root,
                 robot_type="univtac",
@@ -422,67 +576,90 @@ def _import(
         summary.files.append(str(file))
         summary.lengths.append(int(ep["length"]))
         summary.tasks.append(task)
-        summary.contact_at_start.append(
-            [s for i, s in enumerate(opts.paths.sensors) if ep["contact"][0, i] > 0.5]
-        )
-        for s in opts.paths.sensors:
-            press = ep[f"press/{s}"]
-            t = int(np.argmin(press))
-            if s not in best or press[t] < best[s][0]:
-                best[s] = (float(press[t]), ep[f"rgb/{s}"][t].copy())
-                summary.least_pressed[s] = {"episode": e, "frame": t, "press_depth": float(press[t])}
+        summary.tactile_groups.append(dict(ep["groups"]))
+        summary.contact_sources.append(dict(ep["source"]))
+        summary.contact_at_start.append([s for i, s in enumerate(sensors) if ep["contact"][0, i] > 0.5])
+        summary.contact_rates.append({s: float(np.mean(ep[f"contact/{s}"])) for s in sensors})
+        for s in sensors:
+            slack = ep[f"slack/{s}"]
+            t = int(np.argmax(slack))
+            if s not in best or slack[t] > best[s][0]:
+                depth = ep[f"depth/{s}"][t].copy() if opts.include_depth else None
+                marker = ep[f"marker/{s}"].shape[1:] if opts.include_marker else None
+                best[s] = (float(slack[t]), ep[f"rgb/{s}"][t].copy(), depth, marker)
+                summary.least_pressed[s] = {
+                    "episode": e,
+                    "frame": t,
+                    "source": ep["source"][s],
+                    "value": float(ep[f"signal/{s}"][t]),
+                    "in_contact": bool(ep[f"contact/{s}"][t]),
+                }
     ds.finalize()
-    ref_dir = root / "meta" / "tactile_reference"
-    for s in opts.paths.sensors:
-        depth, image = best[s]
-        limit = (
-            opts.contact_depth_threshold
-            if opts.reference_max_press_depth is None
-            else opts.reference_max_press_depth
-        )
-        if depth <= limit:
-            ref_dir.mkdir(parents=True, exist_ok=True)
-            path = ref_dir / f"tactile_{s}.png"
-            cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-            summary.reference_images[s] = str(path)
-        else:
-            summary.reference_images[s] = None
+    _write_references(root, opts, best, summary)
     record = {"settings": asdict(opts), "summary": asdict(summary), "video": video, "repo_id": repo_id}
     (root / IMPORT_RECORD).write_text(json.dumps(record, indent=2, sort_keys=True))
     return summary
 
 
+def _write_references(root: Path, opts: UniVTACImportOptions, best: dict[str, tuple], summary: ImportSummary):
+    """No-contact references per sensor, for `--policy.reference_mode=image`."""
+    import cv2
+
+    ref_dir = root / REFERENCE_DIR
+    ref_dir.mkdir(parents=True, exist_ok=True)
+    for s, (slack, image, depth, marker_shape) in best.items():
+        untouched = slack >= 0
+        summary.reference_images[s] = None
+        if untouched:
+            path = ref_dir / f"tactile_{s}.png"
+            cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            summary.reference_images[s] = str(path)
+            if depth is not None:
+                np.save(ref_dir / f"{s}_depth.npy", depth)
+                summary.reference_arrays[f"{s}_depth"] = str(ref_dir / f"{s}_depth.npy")
+        if marker_shape is not None:
+            # Displacements are measured from the untouched marker grid: zero is the exact no-contact marker
+            # reference, whether or not any frame is untouched.
+            np.save(ref_dir / f"{s}_marker.npy", np.zeros(marker_shape, np.float32))
+            summary.reference_arrays[f"{s}_marker"] = str(ref_dir / f"{s}_marker.npy")
+
+
 def start_in_contact_report(summary: ImportSummary, sensors: list[str]) -> str:
-    """What to print about the reference: which tasks start in contact and what to train them with."""
+    """Per task: how many episodes start in contact and which reference mode to train them with."""
     lines = []
     starting = summary.tasks_starting_in_contact()
     refs = [summary.reference_images.get(s) for s in sensors]
     ref_flag = (
         f"--policy.reference_images='[{','.join(refs)}]'"
         if all(refs)
-        else "--policy.reference_images='[...]'"
+        else "--policy.reference_images='[...]' (no-contact images: import a lift_bottle or lift_can "
+        "episode, which start untouched, with the same sensors)"
     )
     for task in dict.fromkeys(summary.tasks):
         n = summary.tasks.count(task)
         if task in starting:
             lines.append(
-                f"task {task!r}: {starting[task]} of {n} episodes start in contact (press depth > threshold at "
-                "frame 0): this task starts in contact: train with `--policy.reference_mode=image` and a "
-                f"no-contact image ({ref_flag}), or `key`; the default first_frame reference is wrong here."
+                f"task {task!r}: {starting[task]} of {n} episodes start in contact: train with "
+                f"`--policy.reference_mode=image` and a no-contact reference ({ref_flag}); the default "
+                "first_frame reference would be a pressed gel."
             )
         else:
-            lines.append(f"task {task!r}: no episode starts in contact; the first_frame reference works.")
+            lines.append(
+                f"task {task!r}: 0 of {n} episodes start in contact; the first_frame reference works."
+            )
     for s in sensors:
         lp = summary.least_pressed[s]
+        what = f"{'max press depth' if lp['source'] == FROM_PRESS_DEPTH else 'min depth'} {lp['value']:g} mm"
         if summary.reference_images.get(s):
             lines.append(
-                f"no-contact reference for tactile_{s}: {summary.reference_images[s]} (episode {lp['episode']}, "
-                f"frame {lp['frame']}, press depth {lp['press_depth']:g})."
+                f"no-contact reference for tactile_{s}: {summary.reference_images[s]} (episode "
+                f"{lp['episode']}, frame {lp['frame']}, {what})."
             )
         else:
             lines.append(
-                f"no unpressed frame for tactile_{s} (least press depth {lp['press_depth']:g}, episode "
-                f"{lp['episode']} frame {lp['frame']}): no reference image written; record one with the sensor "
-                "untouched for reference_mode=image."
+                f"no untouched frame for tactile_{s} (least pressed: episode {lp['episode']} frame "
+                f"{lp['frame']}, {what}): no reference image written."
             )
+    for name, path in summary.reference_arrays.items():
+        lines.append(f"no-contact reference for observation.tactile.{name}: {path}.")
     return "\n".join(lines)

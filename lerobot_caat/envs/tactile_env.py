@@ -20,7 +20,6 @@ With ``tactile_format="taxels"`` the tactile images are replaced by top-level fl
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 from lerobot_caat.envs._gl import configure_mujoco_gl
@@ -60,6 +59,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
+from lerobot_caat.envs.task_base import PadReading  # noqa: E402
 from lerobot_caat.envs.tasks import make_task  # noqa: E402
 
 
@@ -247,22 +247,6 @@ def build_model_xml(objects_xml: str, taxels: tuple[int, int], offscreen: int) -
     <tactile name="tactile_right" geom="tacframe_right" mesh="tactile_plate"/>
   </sensor>
 </mujoco>"""
-
-
-@dataclass
-class PadReading:
-    """Per-pad contact quantities at the end of a control step."""
-
-    contact: bool = False
-    normal_force: float = 0.0  # N, pressing into the pad
-    shear: np.ndarray = field(
-        default_factory=lambda: np.zeros(2)
-    )  # N, (horizontal, vertical-up) in pad frame
-    slip: float = 0.0  # mean slip speed over the patch (m/s)
-    depth: np.ndarray | None = None  # (rows, cols) indentation (m), row 0 = top
-    # force (N) and torque (N m, about the sensing-face centre) on the pad, in the pad frame: x = image right,
-    # y = image down, z = into the pad (the direction the object presses it)
-    wrench: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
 
 class CaatTactileEnv(gym.Env):

@@ -1,16 +1,17 @@
-"""What every caat_tactile task and scripted expert shares: the task interface and the expert base class."""
+"""What every caat_tactile task and scripted expert shares: the task interface, the expert base class, and the env
+as they see it (``TaskEnv``, implemented by ``CaatTactileEnv``, which imports the tasks, not the reverse)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from lerobot_caat.envs.constants import MAX_POS_STEP
 
 if TYPE_CHECKING:
-    from lerobot_caat.envs.tactile_env import CaatTactileEnv
+    import mujoco
 
 
 @dataclass
@@ -19,6 +20,50 @@ class TaskStatus:
     failed: bool = False
     reason: str = ""
     metrics: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class PadReading:
+    """Per-pad contact quantities at the end of a control step."""
+
+    contact: bool = False
+    normal_force: float = 0.0  # N, pressing into the pad
+    shear: np.ndarray = field(
+        default_factory=lambda: np.zeros(2)
+    )  # N, (horizontal, vertical-up) in pad frame
+    slip: float = 0.0  # mean slip speed over the patch (m/s)
+    depth: np.ndarray | None = None  # (rows, cols) indentation (m), row 0 = top
+    # force (N) and torque (N m, about the sensing-face centre) on the pad, in the pad frame: x = image right,
+    # y = image down, z = into the pad (the direction the object presses it)
+    wrench: np.ndarray = field(default_factory=lambda: np.zeros(6))
+
+
+class TaskEnv(Protocol):
+    """What tasks and experts use of the env (``CaatTactileEnv``)."""
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    pads: list[PadReading]
+    task_spec: TactileTask
+    _target: np.ndarray  # servo targets: x, y, z, yaw, grip
+    _dof: dict[str, int]  # hand joint name -> dof address
+
+    @property
+    def hand_pos(self) -> np.ndarray: ...
+
+    @property
+    def grip_command(self) -> float: ...
+
+    @property
+    def grip_force(self) -> float: ...
+
+    def set_hand(
+        self, pos: np.ndarray, yaw: float = 0.0, closure: tuple[float, float] = (0.0, 0.0)
+    ) -> None: ...
+
+    def settle(self, seconds: float) -> None: ...
+
+    def geom_contacts(self, geom_a: int, others: set[int] | None = None) -> list[int]: ...
 
 
 def _quat_tilt(q: np.ndarray) -> float:
@@ -39,13 +84,13 @@ class TactileTask:
     max_episode_steps: int = 150
 
     def __init__(self) -> None:
-        self.env: CaatTactileEnv | None = None
+        self.env: TaskEnv | None = None
 
     # -- to implement
     def objects_xml(self) -> str:
         raise NotImplementedError
 
-    def bind(self, env: CaatTactileEnv) -> None:
+    def bind(self, env: TaskEnv) -> None:
         self.env = env
 
     def reset(self, rng: np.random.Generator, contact_at_start: bool) -> None:

@@ -18,16 +18,11 @@ Each task reports ``is_success`` and a touch-use metric in ``info``.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
-from lerobot_caat.envs.task_base import Expert, TactileTask
+from lerobot_caat.envs.task_base import Expert, TactileTask, TaskEnv
 from lerobot_caat.envs.tasks_insert import InsertTubeTask
 from lerobot_caat.envs.tasks_key import PullOutKeyTask
 from lerobot_caat.envs.tasks_lift import LiftBottleTask, LiftCanTask
 from lerobot_caat.envs.tasks_shelf import PutBottleInShelfTask
-
-if TYPE_CHECKING:
-    from lerobot_caat.envs.tactile_env import CaatTactileEnv
 
 TASKS: dict[str, type[TactileTask]] = {
     t.name: t for t in (LiftBottleTask, LiftCanTask, InsertTubeTask, PutBottleInShelfTask, PullOutKeyTask)
@@ -41,6 +36,6 @@ def make_task(name: str) -> TactileTask:
     return TASKS[name]()
 
 
-def make_expert(env: CaatTactileEnv, seed: int, touch_blind: bool = False) -> Expert:
+def make_expert(env: TaskEnv, seed: int, touch_blind: bool = False) -> Expert:
     """Scripted expert for ``env`` (an unwrapped ``CaatTactileEnv``) after ``env.reset``."""
     return env.task_spec.make_expert(seed, touch_blind)

@@ -2,16 +2,11 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from lerobot_caat.envs.constants import FINGER_OPEN
 from lerobot_caat.envs.scene_xml import four_walls_xml
-from lerobot_caat.envs.task_base import Expert, TactileTask, TaskStatus
-
-if TYPE_CHECKING:
-    from lerobot_caat.envs.tactile_env import CaatTactileEnv
+from lerobot_caat.envs.task_base import Expert, TactileTask, TaskEnv, TaskStatus
 
 
 class InsertTubeExpert(Expert):
@@ -80,7 +75,7 @@ class InsertTubeTask(TactileTask):
             friction="1.0 0.01 0.0005" condim="4"/>
     </body>"""
 
-    def bind(self, env: CaatTactileEnv) -> None:
+    def bind(self, env: TaskEnv) -> None:
         super().bind(env)
         self.body, self.qadr, self.dadr = self._free_body("tube")
         self.block = env.model.body("hole_block").id

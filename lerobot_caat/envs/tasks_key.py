@@ -2,16 +2,11 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from lerobot_caat.envs.constants import FINGER_OPEN, G
-from lerobot_caat.envs.task_base import Expert, TactileTask, TaskStatus
+from lerobot_caat.envs.task_base import Expert, TactileTask, TaskEnv, TaskStatus
 from lerobot_caat.envs.tasks_lift import GraspLiftExpert
-
-if TYPE_CHECKING:
-    from lerobot_caat.envs.tactile_env import CaatTactileEnv
 
 
 class PullOutKeyTask(TactileTask):
@@ -40,7 +35,7 @@ class PullOutKeyTask(TactileTask):
       </body>
     </body>"""
 
-    def bind(self, env: CaatTactileEnv) -> None:
+    def bind(self, env: TaskEnv) -> None:
         super().bind(env)
         m = env.model
         self.slot = m.body("slot").id

@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from lerobot_caat.envs.constants import FINGER_OPEN, MAX_GRIP_FORCE, G
-from lerobot_caat.envs.task_base import Expert, TactileTask, TaskStatus, _quat_tilt
-
-if TYPE_CHECKING:
-    from lerobot_caat.envs.tactile_env import CaatTactileEnv
+from lerobot_caat.envs.task_base import Expert, TactileTask, TaskEnv, TaskStatus, _quat_tilt
 
 
 class GraspLiftExpert(Expert):
@@ -113,7 +109,7 @@ class _LiftTask(TactileTask):
             pos="0 0 {self.half_h + 0.01}" mass="0.001" rgba="0.9 0.9 0.9 1" contype="0" conaffinity="0"/>
     </body>"""
 
-    def bind(self, env: CaatTactileEnv) -> None:
+    def bind(self, env: TaskEnv) -> None:
         super().bind(env)
         self.body, self.qadr, self.dadr = self._free_body(self.obj)
         self.geom = env.model.geom(self.obj).id

@@ -2,16 +2,11 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from lerobot_caat.envs.constants import FINGER_OPEN
 from lerobot_caat.envs.scene_xml import four_walls_xml
-from lerobot_caat.envs.task_base import Expert, TactileTask, TaskStatus, _quat_tilt
-
-if TYPE_CHECKING:
-    from lerobot_caat.envs.tactile_env import CaatTactileEnv
+from lerobot_caat.envs.task_base import Expert, TactileTask, TaskEnv, TaskStatus, _quat_tilt
 
 
 class ShelfExpert(Expert):
@@ -103,7 +98,7 @@ class PutBottleInShelfTask(TactileTask):
             friction="0.9 0.01 0.0005" condim="4"/>
     </body>"""
 
-    def bind(self, env: CaatTactileEnv) -> None:
+    def bind(self, env: TaskEnv) -> None:
         super().bind(env)
         self.body, self.qadr, self.dadr = self._free_body("bottle")
         self.cubby = env.model.body("cubby").id

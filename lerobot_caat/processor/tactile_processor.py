@@ -20,6 +20,7 @@ from lerobot.processor import (
     ProcessorStepRegistry,
 )
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
 from lerobot_caat.core.constants import TACTILE_PREPARED_KEY, reference_key
@@ -31,8 +32,100 @@ from lerobot_caat.core.tactile_images import (
     prepare_tactile,
     tactile_value_range,
 )
+from lerobot_caat.core.tactile_inputs import TactileInputForming
 
 TACTILE_PROCESSOR_NAME = "caat_tactile_processor"
+TACTILE_INPUTS_PROCESSOR_NAME = "caat_tactile_inputs_processor"
+
+
+@ProcessorStepRegistry.register(TACTILE_INPUTS_PROCESSOR_NAME)
+@dataclass(eq=False)
+class CAATTactileInputsProcessorStep(ObservationProcessorStep):
+    """Forms tactile inputs from what a robot records, before the ``caat_tactile_processor`` step.
+
+    - ``state_sensors`` (the policy's `tactile_state_sensors`): their columns of ``observation.state``, named
+      ``state_names``, become tactile arrays ``observation.tactile.<name>`` and leave the state, which keeps
+      the other columns in their order (:mod:`lerobot_caat.core.state_columns`);
+    - ``window_shapes``: tactile windows (T samples per frame) become frames of their latest sample and their
+      change (:mod:`lerobot_caat.core.tactile_windows`), and so do the reference keys of ``window_references``.
+
+    Any leading dims (batch, observation history).
+    """
+
+    # Names of the recorded `observation.state` columns, in order.
+    state_names: list[str] | None = None
+    # Prefixes of the state columns that are tactile sensors.
+    state_sensors: list[str] = field(default_factory=list)
+    # Tactile window key -> its raw per-frame shape (T, ...).
+    window_shapes: dict[str, list[int]] = field(default_factory=dict)
+    # Reference key -> the tactile window key it is the reference of (reference_mode="key").
+    window_references: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self._forming = TactileInputForming(
+            self.state_names, self.state_sensors, self.window_shapes, self.window_references
+        )
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        return self._forming(observation)
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "state_names": self.state_names,
+            "state_sensors": list(self.state_sensors),
+            "window_shapes": {k: list(v) for k, v in self.window_shapes.items()},
+            "window_references": dict(self.window_references),
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        obs = features.get(PipelineFeatureType.OBSERVATION, {})
+        forming = self._forming
+        if forming.sensors and OBS_STATE in obs:
+            for sensor in forming.sensors:
+                obs[sensor.key] = PolicyFeature(type=FeatureType.STATE, shape=sensor.shape)
+            if forming.kept:
+                obs[OBS_STATE] = PolicyFeature(type=obs[OBS_STATE].type, shape=(len(forming.kept),))
+            else:
+                obs.pop(OBS_STATE)
+        return features
+
+
+def make_tactile_inputs_step(config) -> CAATTactileInputsProcessorStep | None:
+    """The inputs step of a CAAT config, or None when it has no state sensors and no windows."""
+    forming = TactileInputForming.from_config(config)
+    if not config.has_tactile or not forming.active:
+        return None
+    return CAATTactileInputsProcessorStep(
+        state_names=forming.state_names,
+        state_sensors=list(config.tactile_state_sensors),
+        window_shapes={k: list(v) for k, v in forming.window_shapes.items()},
+        window_references=forming.window_references,
+    )
+
+
+def processor_stats(config, dataset_stats: dict[str, dict] | None) -> dict[str, dict] | None:
+    """Split a CAAT config's tactile features, default an unset `tactile_value_range` of float sensors to the
+    dataset's per-channel min / max, and return ``dataset_stats`` with ``observation.state`` cut to the columns the
+    backbone sees (the `tactile_state_sensors` columns leave it)."""
+    config.split_tactile_features()
+    config.set_value_range_from_stats(dataset_stats)
+    forming = TactileInputForming.from_config(config)
+    if not dataset_stats or not forming.sensors or OBS_STATE not in dataset_stats:
+        return dataset_stats
+    width = len(forming.state_names)
+    kept = list(forming.kept or [])
+    state = {}
+    for name, value in dataset_stats[OBS_STATE].items():
+        shape = tuple(getattr(value, "shape", ()))
+        state[name] = value[..., kept] if shape and shape[-1] == width else value  # e.g. "count" stays
+    stats = dict(dataset_stats)
+    if kept:
+        stats[OBS_STATE] = state
+    else:
+        stats.pop(OBS_STATE)
+    return stats
 
 
 @ProcessorStepRegistry.register(TACTILE_PROCESSOR_NAME)
@@ -251,15 +344,18 @@ def make_caat_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """Stock Rename -> Batch -> [caat_tactile_processor] -> Device -> Normalize, and Unnormalize -> cpu.
+    """Stock Rename -> Batch -> [caat_tactile_inputs_processor] -> [caat_tactile_processor] -> Device ->
+    Normalize, and Unnormalize -> cpu.
 
     The stock step names (``rename_observations_processor``, ``device_processor``,
     ``normalizer_processor``, ``unnormalizer_processor``) stay, so ``lerobot-eval`` and fine-tuning
     overrides keep working. Without tactile sensors the pipelines equal the stock ones.
     """
-    config.split_tactile_features()
+    dataset_stats = processor_stats(config, dataset_stats)
     s = make_default_policy_processor_steps(config, dataset_stats, normalizer_device=config.device)
     tactile = [make_tactile_processor_step(config)] if config.has_tactile else []
+    inputs = make_tactile_inputs_step(config)
+    tactile = [inputs, *tactile] if inputs is not None else tactile
     return make_policy_processor_pipelines(
         input_steps=[s.rename_observations, s.add_batch_dim, *tactile, s.to_device, s.normalize],
         output_steps=[s.unnormalize, s.to_cpu],

@@ -1,16 +1,17 @@
 """Import UniVTAC episode HDF5 files (one per episode) into a LeRobotDataset v3.
 
-Example::
+Example (a released task folder; the files store neither rate nor task)::
 
-    lerobot-caat-import-univtac --input=data/univtac/insert_tube \\
+    lerobot-caat-import-univtac --input=data/univtac/insert_tube/clean \\
         --dataset.repo_id=local/univtac_insert_tube --dataset.root=outputs/data/univtac_insert_tube \\
-        --task="insert the tube into the hole"
+        --fps=60 --task="insert the tube into the hole" --joint_dims=8
 
-The mapping (cameras, tactile images, depth/marker, state, actions, contact labels from press depth, fps)
-and every remappable HDF5 path are described in ``docs/univtac.md`` and :mod:`lerobot_caat.datasets.univtac`.
-At the end it prints which tasks start in contact (those need ``--policy.reference_mode=image``) and writes
-a no-contact reference image per sensor to ``<root>/meta/tactile_reference/tactile_<sensor>.png`` when some
-frame has no press; the settings and findings go to ``<root>/meta/caat_import.json``.
+Both UniVTAC layouts are read (the released files and its current writer's, detected per file); the mapping
+(cameras, tactile images, depth/marker, state, actions, contact labels, fps, task) and every option are
+described in ``docs/univtac.md`` and :mod:`lerobot_caat.datasets.univtac`. At the end it prints, per task,
+how many episodes start in contact and which reference mode to train them with, and writes no-contact
+references to ``<root>/meta/tactile_reference/``; the settings and findings go to
+``<root>/meta/caat_import.json``.
 """
 
 import logging

@@ -27,9 +27,12 @@ from pathlib import Path
 from lerobot.configs import parser
 
 from lerobot_caat.datasets.contact_labels import (
+    DEFAULT_THRESHOLD,
+    DEFAULT_THRESHOLDS,
     LABEL_RECORD,
     ContactScoreConfig,
     compare_labels,
+    default_threshold,
     score_dataset,
     score_for,
     write_labelled_dataset,
@@ -37,19 +40,14 @@ from lerobot_caat.datasets.contact_labels import (
 
 logger = logging.getLogger(__name__)
 
-# Chosen by benchmarks/choose_contact_threshold.py on the suite (docs/contact_labels.md): the middle of the
-# widest gap between out-of-contact and in-contact scores on episodes 0-99 of the collected demos (0.1256),
-# rounded: contact when more than 1/8 of the gel changed.
-DEFAULT_THRESHOLD = 0.125
-# (form, score) -> the default threshold, chosen the same way on the suite's collections (docs/contact_labels.md;
-# float sensors on the taxel-form collection, "Float sensors"). A pair without one needs `--threshold`.
-DEFAULT_THRESHOLDS: dict[tuple[str, str], float] = {
-    ("image", "changed_fraction"): DEFAULT_THRESHOLD,
-    # Taxel arrays: the same gap as the images (held-out no-contact max 0.0005, contact min 0.478; sweep 0.113).
-    ("taxels", "changed_fraction"): DEFAULT_THRESHOLD,
-    # The pad wrenches, mean |w - w_ref| in fractions of the value range: the middle of the gap 0 / 0.0189.
-    ("vector", "mean_abs"): 0.008,
-}
+# The rule's defaults live with the rule (training without recorded labels uses them too).
+__all__ = [
+    "DEFAULT_THRESHOLD",
+    "DEFAULT_THRESHOLDS",
+    "LabelContactConfig",
+    "default_threshold",
+    "label_contact",
+]
 
 
 @dataclass
@@ -98,17 +96,6 @@ class LabelContactConfig(ContactScoreConfig):
         self.validate()
         if self.threshold is not None and self.threshold < 0:
             raise ValueError(f"`--threshold={self.threshold}` must be >= 0.")
-
-
-def default_threshold(form: str, score: str) -> float:
-    """The command's threshold for sensors of ``form`` scored by ``score`` when `--threshold` is not given."""
-    if (form, score) not in DEFAULT_THRESHOLDS:
-        raise ValueError(
-            f"no default `--threshold` for {form} sensors with score={score} (none was chosen on the suite; "
-            f"defaults exist for {sorted(DEFAULT_THRESHOLDS)}): pass one, and check it with `--evaluate_against` "
-            "on a labelled subset."
-        )
-    return DEFAULT_THRESHOLDS[(form, score)]
 
 
 def label_contact(cfg: LabelContactConfig) -> tuple[Path, dict]:

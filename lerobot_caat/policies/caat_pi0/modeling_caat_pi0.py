@@ -18,7 +18,8 @@ matching, Euler integration, RTC, queues, key fixing of pi0 checkpoints) is LeRo
     learnable weight ``beta_l`` (``model.caat.readout_blend``), initialised at ``caat_blend_init`` = 0: a
     stock pi0 checkpoint loaded into ``caat_pi0`` gives exactly stock pi0's actions until it is trained.
 - :class:`CAATPI0Policy` (``PI0Policy`` subclass): tactile inputs, contact loss, PEFT defaults (CAAT modules
-  fully trained), CAAT learning rate, warm-start loading with an exact missing-key check.
+  fully trained, a frozen pretrained encoder / detector left frozen), CAAT learning rate, warm-start loading
+  with an exact missing-key check.
 """
 
 from __future__ import annotations
@@ -130,6 +131,30 @@ class ReadoutBlend(nn.Module):
     def __init__(self, num_layers: int, init: float):
         super().__init__()
         self.weight = nn.Parameter(torch.full((num_layers,), float(init)))
+
+
+def trainable_parts(module: nn.Module, name: str) -> list[str]:
+    """Full names of the largest submodules of ``module`` (itself named ``name``) whose parameters all train.
+
+    PEFT's ``modules_to_save`` trains a copy of each listed module with *every* parameter trainable
+    (``ModulesToSaveWrapper.update``), so the CAAT module, which may hold a frozen pretrained tactile
+    encoder and contact detector, is listed as its trainable children instead: the frozen parts stay in
+    the base model, frozen, and out of the adapter. A module without trainable parameters gives ``[]``.
+    """
+    params = list(module.parameters())
+    if not any(p.requires_grad for p in params):
+        return []
+    if all(p.requires_grad for p in params):
+        return [name]
+    own = [n for n, _ in module.named_parameters(recurse=False)]
+    if own:
+        raise ValueError(
+            f"{name} holds both frozen and trainable parameters and parameters of its own ({own}): PEFT's "
+            "modules_to_save cannot train only part of it. Move its own parameters into a submodule."
+        )
+    return [
+        part for child, sub in module.named_children() for part in trainable_parts(sub, f"{name}.{child}")
+    ]
 
 
 @dataclass
@@ -627,24 +652,60 @@ class CAATPI0Policy(CAATPolicyMixin, PI0Policy):
         return self.with_fusion_scalar_group(groups)
 
     def _get_default_peft_targets(self) -> dict[str, Any]:
-        """pi0's LoRA targets; the new CAAT modules are trained fully (PEFT ``modules_to_save``)."""
+        """pi0's LoRA targets; the new CAAT modules are trained fully (PEFT ``modules_to_save``), except a
+        frozen pretrained tactile encoder or contact detector (:func:`trainable_parts`)."""
         targets = dict(super()._get_default_peft_targets())
-        targets["modules_to_save"] = [CAAT_MODULE_NAME] if self.config.has_tactile else []
+        targets["modules_to_save"] = self._trainable_caat_parts() if self.config.has_tactile else []
         return targets
 
+    def _trainable_caat_parts(self) -> list[str]:
+        return trainable_parts(self.model.caat, f"model.{CAAT_MODULE_NAME}")
+
     def _validate_peft_config(self, peft_config) -> None:
+        """Make ``modules_to_save`` hold the trainable CAAT parts and nothing frozen.
+
+        ``caat`` (the whole module) is replaced by its trainable parts (itself when nothing in it is frozen);
+        an entry that names a frozen part (or a module holding one) is refused: PEFT would train a copy of it.
+        """
         super()._validate_peft_config(peft_config)
         if not self.config.has_tactile:
             return
-        modules = list(peft_config.modules_to_save or [])
-        if CAAT_MODULE_NAME not in modules:
+        root = f"model.{CAAT_MODULE_NAME}"
+        trainable = self._trainable_caat_parts()
+        modules = dict(self.named_modules())
+        listed = list(peft_config.modules_to_save or [])
+        kept, whole_listed = [], False
+        for entry in listed:
+            # PEFT's match: the module's full name is the entry or ends with "." + entry.
+            matches = [k for k in modules if k == entry or k.endswith(f".{entry}")]
+            if root in matches:
+                whole_listed = True  # the whole CAAT module: its trainable parts are added below
+                continue
+            for key in matches:
+                frozen = [n for n, p in modules[key].named_parameters() if not p.requires_grad]
+                if frozen and key.startswith(f"{root}."):
+                    raise ValueError(
+                        f"PEFT `full_training_modules`/`modules_to_save` lists {entry!r}, whose module "
+                        f"{key!r} holds frozen parameters (e.g. {key}.{frozen[0]}: the pretrained tactile "
+                        "encoder with `freeze_tactile_encoder`, or the contact detector with "
+                        "`freeze_contact_detector`); PEFT would fine-tune a copy of it. Leave it out (the "
+                        f"trainable CAAT parts are added automatically: {trainable}) or unfreeze it in the "
+                        "policy config."
+                    )
+            if any(key.startswith(f"{part}.") for key in matches for part in trainable):
+                continue  # inside a trainable part that is listed whole
+            kept.append(entry)
+        missing = [part for part in trainable if part not in kept]
+        if missing and not whole_listed:
             logger.warning(
-                "PEFT `full_training_modules`/`modules_to_save` %s does not list %r: adding it, so the new CAAT "
-                "modules (tactile tokenizer, contact detector, readout blends) are fully trained.",
-                modules,
-                CAAT_MODULE_NAME,
+                "PEFT `full_training_modules`/`modules_to_save` %s does not list the trainable CAAT parts "
+                "%s: adding them, so the new CAAT modules (tactile tokenizer, contact detector, readout "
+                "blends) are fully trained; a frozen pretrained tactile encoder or contact detector stays "
+                "frozen.",
+                listed,
+                missing,
             )
-            peft_config.modules_to_save = [*modules, CAAT_MODULE_NAME]
+        peft_config.modules_to_save = [*kept, *missing]
 
     # --- loading ------------------------------------------------------------------------------
     @classmethod

@@ -18,7 +18,11 @@ from lerobot.processor import (
 )
 
 from lerobot_caat.policies.caat_pi0.configuration_caat_pi0 import CAATPI0Config
-from lerobot_caat.processor.tactile_processor import make_tactile_processor_step
+from lerobot_caat.processor.tactile_processor import (
+    make_tactile_inputs_step,
+    make_tactile_processor_step,
+    processor_stats,
+)
 
 
 def make_caat_pi0_pre_post_processors(
@@ -35,10 +39,11 @@ def make_caat_pi0_pre_post_processors(
     - ``caat_tactile_processor`` runs after tokenisation and before device placement (tactile keys are not
       policy input features, so the stock normaliser never touches them).
 
-    Rename -> Batch -> NewLine -> Tokenizer -> [caat_tactile_processor] -> Device -> Relative -> Normalize;
+    Rename -> Batch -> NewLine -> Tokenizer -> [caat_tactile_inputs_processor] -> [caat_tactile_processor] ->
+    Device -> Relative -> Normalize;
     Unnormalize -> Absolute -> cpu.
     """
-    config.split_tactile_features()
+    dataset_stats = processor_stats(config, dataset_stats)
     relative_step = RelativeActionsProcessorStep(
         enabled=config.use_relative_actions,
         exclude_joints=getattr(config, "relative_exclude_joints", []),
@@ -46,6 +51,8 @@ def make_caat_pi0_pre_post_processors(
     )
     steps = make_default_policy_processor_steps(config, dataset_stats)
     tactile = [make_tactile_processor_step(config)] if config.has_tactile else []
+    inputs = make_tactile_inputs_step(config)
+    tactile = [inputs, *tactile] if inputs is not None else tactile
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,
         steps.add_batch_dim,

@@ -22,7 +22,7 @@ noise (``seeds_needed``). A second table gives the plain alternative that assume
 components: the t interval over the per-seed differences (``per_seed_difference``; one value per shared training
 seed, the two methods' success over the same episodes and ranked checkpoints, seeds - 1 degrees of freedom).
 
-    python -m lerobot_caat.bench.variance --results benchmarks/results/cpu_main benchmarks/results/cpu_lift_variants
+    python benchmarks/grid_variance.py --results benchmarks/results/cpu_main benchmarks/results/cpu_lift_variants
 
 Assumptions, said plainly: one seed variance for every task and method (pooled), seed effects of different
 methods independent (a shared training seed number may correlate them; then the paired term is smaller), and
@@ -38,13 +38,10 @@ import statistics
 import sys
 from collections import defaultdict
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-from lerobot_caat.bench.grid import METHODS
-from lerobot_caat.bench.stats import paired_difference
-
-if TYPE_CHECKING:
-    from lerobot_caat.bench.report import CellResult
+from harness.cells import CellResult, load_cells, paired_scores
+from harness.grid import METHODS
+from harness.stats import paired_difference
 
 # Two-sided 95% t quantiles by degrees of freedom (normal beyond 30); scipy is not a dependency.
 _T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23}
@@ -107,8 +104,6 @@ def by_seed(cells) -> dict[tuple[str, int, str], dict[int, CellResult]]:
 
 def collect(results: list[Path]) -> dict[tuple[str, int, str], dict[int, CellResult]]:
     """:func:`by_seed` over the finished cells of several results folders."""
-    from lerobot_caat.bench.report import load_cells  # the report imports this module
-
     cells = []
     for folder in results:
         found = load_cells(folder)
@@ -175,9 +170,7 @@ def seed_aware_difference(groups, task, demos, a, b, comp):
     if not common:
         raise ValueError(f"{a} and {b} share no training seed on {task} / {demos} demos")
     checkpoints = min(len(c[s].data["ranked_checkpoints"]) for c in (ca, cb) for s in common)
-    from lerobot_caat.bench.report import _paired_scores  # the report imports this module
-
-    _, xa, xb = _paired_scores(list(ca.values()), list(cb.values()))  # the report's own pairing
+    _, xa, xb = paired_scores(list(ca.values()), list(cb.values()))  # the report's pairing
     mean, lo, hi = paired_difference(xa, xb)
     extra = run_variance(comp, len(common), checkpoints)
     return mean, (lo, hi), widen(mean, lo, hi, extra, comp), common, extra
@@ -243,7 +236,9 @@ def widen(mean: float, lo: float, hi: float, extra: float, comp: dict[str, float
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="grid_variance.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--results", nargs="+", type=Path, required=True, help="grid results folders")
     ap.add_argument(
         "--checkpoints_from",

@@ -1,9 +1,9 @@
-"""``lerobot-caat-bench``: fill a benchmark grid cell by cell, resumably.
+"""Fill a benchmark grid cell by cell, resumably (``python benchmarks/run_grid.py``, from the repo root).
 
-    lerobot-caat-bench --config=benchmarks/grids/pilot.json                 # run what is missing, in order
-    lerobot-caat-bench --config=benchmarks/grids/pilot.json --dry_run       # list cells and their state
-    lerobot-caat-bench --config=benchmarks/grids/pilot.json --launcher=slurm --slurm_partition=gpu
-    lerobot-caat-bench --config=benchmarks/grids/pilot.json --report        # tables and plots only
+    python benchmarks/run_grid.py --config=benchmarks/grids/pilot.json            # run what is missing
+    python benchmarks/run_grid.py --config=benchmarks/grids/pilot.json --dry_run  # cells and their state
+    python benchmarks/run_grid.py --config=benchmarks/grids/pilot.json --launcher=slurm --slurm_partition=gpu
+    python benchmarks/run_grid.py --config=benchmarks/grids/pilot.json --report   # tables and plots only
 
 A cell (task, method, demo budget, training seed) is: the task's demo collection (``lerobot-caat-collect``,
 once per task; a budget of N trains on its first N episodes via ``--dataset.episodes``), one ``lerobot-train``
@@ -38,7 +38,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from lerobot_caat.bench.grid import METHODS, Cell, GridConfig
+from harness.grid import METHODS, Cell, GridConfig
 from lerobot_caat.cli_args import cli_flags
 from lerobot_caat.envs.constants import TACTILE_SENSORS
 
@@ -220,7 +220,7 @@ class GridRunner:
 
     def report(self) -> str:
         """Regenerate the grid's tables and plots (paired against the grids it names in ``compare_to``)."""
-        from lerobot_caat.bench.report import write_report
+        from harness.report import write_report
 
         others = [Path(self.grid.results_dir) / name for name in self.grid.compare_to]
         pooled = [Path(self.grid.results_dir) / name for name in self.grid.pool_with]
@@ -269,12 +269,12 @@ class GridRunner:
     def collection_is_complete(self, task: str) -> bool:
         """True when the task's collection exists with this grid's settings, by the collector's own rule (which
         refuses a different dataset at that root): then no collector process is started for the cell."""
-        from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
-        from lerobot_caat.scripts.collect import (
+        from lerobot_caat.envs.collection import (
             CollectConfig,
             CollectDatasetConfig,
             existing_dataset_is_complete,
         )
+        from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
 
         c = self.grid.collect
         cfg = CollectConfig(
@@ -456,7 +456,7 @@ class GridRunner:
         return time.perf_counter() - start, False
 
     def evaluate(self, cell: Cell, progress: bool = True) -> dict:
-        from lerobot_caat.bench.evaluate import evaluate, load_policy
+        from harness.evaluate import evaluate, load_policy
 
         g, e = self.grid, self.grid.eval
         env_cfg = g.env_config(cell.task, evaluation=True)
@@ -501,7 +501,7 @@ class GridRunner:
         Appends to the cell's ``checkpoints`` (same seeds); the ranked checkpoints and ablations stay as they
         were, so the cell's ranked result does not change.
         """
-        from lerobot_caat.bench.evaluate import evaluate, load_policy
+        from harness.evaluate import evaluate, load_policy
 
         path = self.cell_path(cell)
         data = json.loads(path.read_text())
@@ -609,7 +609,7 @@ def _run_cell_job(grid_path: str, cell: Cell, min_free_gb: float) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(
-        prog="lerobot-caat-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="run_grid.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--config", required=True, help="grid JSON, e.g. benchmarks/grids/pilot.json")
     ap.add_argument(
@@ -687,6 +687,9 @@ def main(argv: list[str] | None = None) -> None:
     else:
         import submitit
 
+        # The jobs unpickle `harness.run` in a fresh interpreter (slurm: on another node, with this environment).
+        benchmarks_dir = str(Path(__file__).resolve().parents[1])
+        os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [benchmarks_dir, os.environ.get("PYTHONPATH")]))
         folder = Path(grid.work_dir) / "submitit" / grid.name
         executor = submitit.AutoExecutor(folder=folder, cluster="debug" if args.launcher == "debug" else None)
         if args.launcher == "slurm":

@@ -16,10 +16,10 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
-from lerobot_caat.bench import variance
-from lerobot_caat.bench.grid import METHODS
-from lerobot_caat.bench.report import curve_points, method_order, pooled_counts, pooled_success
-from lerobot_caat.bench.stats import wilson_interval
+from harness import variance
+from harness.cells import curve_points, method_order, pooled_counts, pooled_success
+from harness.grid import METHODS
+from harness.stats import wilson_interval
 
 DTM_PAIRS = {"concat_dtm": "concat", "gate_dtm": "gate", "caat_numerical_dtm": "caat_numerical"}
 # With fewer shared training seeds a row of dots says nothing the report's per-seed column does not.

@@ -39,13 +39,13 @@ class TactileAblation(gym.Wrapper):
         self.donor_seed_offset = donor_seed_offset
         self._donor: dict[str, np.ndarray] | None = None
         self._t = 0
-        from lerobot_caat.scripts.collect import touch_array_names
+        from lerobot_caat.envs.collection import touch_array_names
 
         self._rgb = env.unwrapped.tactile_format == "rgb"
         self._touch = touch_array_names(env.unwrapped.tactile_format)
 
     def _donor_frames(self, seed: int) -> dict[str, np.ndarray]:
-        from lerobot_caat.scripts.collect import expert_seed, run_expert_episode
+        from lerobot_caat.envs.collection import expert_seed, run_expert_episode
 
         base = self.env.unwrapped
         donor_seed = seed + self.donor_seed_offset

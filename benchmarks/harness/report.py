@@ -1,4 +1,4 @@
-"""Tables and plots from a grid's cell JSONs (``lerobot-caat-bench --config=... --report``).
+"""Tables and plots from a grid's cell JSONs (``python benchmarks/run_grid.py --config=... --report``).
 
 Success of a cell is averaged over its ranked checkpoints (the last ``rank_checkpoints``) and evaluation
 episodes; a method's success pools its training seeds. Intervals are 95%: Wilson on the pooled episode
@@ -18,9 +18,20 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
-from lerobot_caat.bench import variance
-from lerobot_caat.bench.grid import METHODS
-from lerobot_caat.bench.stats import paired_difference, pearson, wilson_interval
+from harness import variance
+from harness.cells import (
+    CellResult,
+    curve_points,
+    group_cells,
+    load_cells,
+    method_order,
+    paired_scores,
+    pooled_counts,
+    pooled_success,
+)
+from harness.grid import METHODS
+from harness.plots import write_plots
+from harness.stats import paired_difference, pearson, wilson_interval
 
 # Headline touch-use metric per task family (lower is better except the correlation).
 TOUCH_METRICS = {
@@ -33,40 +44,8 @@ MM_METRICS = {"insertion_offset_error", "release_gap"}
 # bottle was never released): a median over them would mix the sentinel in, so they are left out and counted.
 EVENT_METRICS = {"insertion_offset_error", "release_gap", "press_depth"}
 # Fewest degrees of freedom of the pooled seed variance (a method with k training seeds gives k - 1, see
-# ``lerobot_caat.bench.variance``) for the report's widened intervals; below it that column reads n/a.
+# ``harness.variance``) for the report's widened intervals; below it that column reads n/a.
 MIN_SEED_DF = 5
-
-
-@dataclass
-class CellResult:
-    data: dict
-
-    @property
-    def key(self) -> tuple[str, int, str]:
-        c = self.data["cell"]
-        return c["task"], c["demos"], c["method"]
-
-    def ranked_episodes(self) -> list[list[dict]]:
-        return [self.data["checkpoints"][s]["episodes"] for s in self.data["ranked_checkpoints"]]
-
-    def successes(self) -> tuple[int, int]:
-        eps = [e for ck in self.ranked_episodes() for e in ck]
-        return sum(e["success"] for e in eps), len(eps)
-
-    def episode_scores(self) -> dict[int, float]:
-        """Env seed -> success averaged over the ranked checkpoints."""
-        scores: dict[int, list[float]] = defaultdict(list)
-        for ck in self.ranked_episodes():
-            for e in ck:
-                scores[e["seed"]].append(float(e["success"]))
-        return {s: sum(v) / len(v) for s, v in scores.items()}
-
-
-def load_cells(results: Path) -> list[CellResult]:
-    cells = []
-    for path in sorted((results / "cells").glob("*.json")):
-        cells.append(CellResult(json.loads(path.read_text())))
-    return cells
 
 
 def machine_label(machine: dict) -> str:
@@ -84,53 +63,6 @@ def _pct(x: float) -> str:
 
 def _interval(lo: float, hi: float) -> str:
     return f"[{_pct(lo)}, {_pct(hi)}]"
-
-
-def pooled_success(cells: list[CellResult]) -> tuple[int, int, float, float]:
-    """Successes and episodes pooled over cells (seeds) and ranked checkpoints, with the Wilson bounds."""
-    k = sum(c.successes()[0] for c in cells)
-    n = sum(c.successes()[1] for c in cells)
-    return (k, n, *wilson_interval(k, n))
-
-
-def method_order(methods) -> list[str]:
-    return [m for m in METHODS if m in methods]
-
-
-def _group(cells: list[CellResult]) -> dict[tuple[str, int, str], list[CellResult]]:
-    groups: dict[tuple[str, int, str], list[CellResult]] = defaultdict(list)
-    for c in cells:
-        groups[c.key].append(c)
-    return groups
-
-
-def _pooled_scores(cells: list[CellResult]) -> dict[int, float]:
-    """Env seed -> success averaged over every cell (training seed) and ranked checkpoint."""
-    per_seed: dict[int, list[float]] = defaultdict(list)
-    for c in cells:
-        for s, v in c.episode_scores().items():
-            per_seed[s].append(v)
-    return {s: sum(v) / len(v) for s, v in per_seed.items()}
-
-
-def curve_points(
-    cells: list[CellResult],
-) -> dict[tuple[str, int, str], dict[int, dict[int, tuple[int, int]]]]:
-    """(task, demos, method) -> step -> training seed -> (successes, episodes), for the cells evaluated at more
-    checkpoints than they rank (`--curve` or the grid's `curve_checkpoints`)."""
-    points: dict = defaultdict(lambda: defaultdict(dict))
-    for c in cells:
-        if len(c.data["checkpoints"]) <= len(c.data["ranked_checkpoints"]):
-            continue
-        for step, ck in c.data["checkpoints"].items():
-            eps = ck["episodes"]
-            points[c.key][int(step)][c.data["cell"]["seed"]] = (sum(e["success"] for e in eps), len(eps))
-    return points
-
-
-def pooled_counts(per_seed: dict[int, tuple[int, int]]) -> tuple[int, int]:
-    """Training seed -> (successes, episodes) at one step: the totals over seeds."""
-    return sum(k for k, _ in per_seed.values()), sum(n for _, n in per_seed.values())
 
 
 def window_scores(steps: dict[int, dict[int, tuple[int, int]]], window: int) -> dict[int, float]:
@@ -348,7 +280,7 @@ def comparison_table(groups: dict, baseline: Path) -> list[str]:
     """Paired differences of this grid's methods minus another grid's methods of the same task and budget:
     the same method first (one setting changed), then every other method of that grid (e.g. a CAAT variant
     against the main grid's concat and gate), on the training seeds both cells have."""
-    other = _group(load_cells(baseline))
+    other = group_cells(load_cells(baseline))
     lines = [
         "",
         f"## Paired differences against grid `{baseline.name}` (same task, budget and episodes)",
@@ -367,7 +299,7 @@ def comparison_table(groups: dict, baseline: Path) -> list[str]:
     ]
     rows = []
     for key, base in pairs:
-        paired = _paired_scores(groups[key], other[base])
+        paired = paired_scores(groups[key], other[base])
         if paired is None:
             continue
         train_seeds, xa, xb = paired
@@ -410,21 +342,6 @@ def pooled_cells(
     return taken, notes
 
 
-def _paired_scores(
-    cells_a: list[CellResult], cells_b: list[CellResult]
-) -> tuple[list[int], list[float], list[float]] | None:
-    """Two methods' cells of one task and budget on the training seeds both have (a seed only one has would
-    compare different training runs): (those seeds, a's and b's per-episode scores on the episodes both
-    evaluated, in episode order); None without a common seed."""
-    common = {c.data["cell"]["seed"] for c in cells_a} & {c.data["cell"]["seed"] for c in cells_b}
-    if not common:
-        return None
-    sa = _pooled_scores([c for c in cells_a if c.data["cell"]["seed"] in common])
-    sb = _pooled_scores([c for c in cells_b if c.data["cell"]["seed"] in common])
-    episodes = sorted(set(sa) & set(sb))
-    return sorted(common), [sa[e] for e in episodes], [sb[e] for e in episodes]
-
-
 def per_seed_differences(cells_a: list[CellResult], cells_b: list[CellResult], seeds: list[int]) -> str:
     """The paired difference on each common training seed alone (points), e.g. ``"1000: +8.5, 1001: +3.0"``:
     whether a pooled difference is carried by every seed or by one. Empty for a single seed."""
@@ -432,7 +349,7 @@ def per_seed_differences(cells_a: list[CellResult], cells_b: list[CellResult], s
         return ""
     parts = []
     for seed in seeds:
-        _, xa, xb = _paired_scores(
+        _, xa, xb = paired_scores(
             [c for c in cells_a if c.data["cell"]["seed"] == seed],
             [c for c in cells_b if c.data["cell"]["seed"] == seed],
         )
@@ -547,7 +464,7 @@ def write_report(
         cells += extra
     if not cells:
         return f"no finished cells under {results / 'cells'}"
-    groups = _group(cells)
+    groups = group_cells(cells)
     noise = RunNoise.of(cells)
     lines = [f"# Grid `{results.name}`", ""]
     commits = sorted({c.data["git_commit"] for c in cells})
@@ -660,7 +577,7 @@ def write_report(
             else f"n/a: fewer than {MIN_SEED_DF} degrees of freedom for the seed term, one per method with two "
             "seeds, k - 1 with k"
         )
-        + "; `python -m lerobot_caat.bench.variance`).",
+        + "; `python benchmarks/grid_variance.py`).",
         "",
         "| task | demos | method | minus | training seeds | difference (points) | 95% interval | "
         "with checkpoints and seeds | episodes | per training seed |",
@@ -678,7 +595,7 @@ def write_report(
         for i, a in enumerate(ordered):
             for b in ordered[:i]:
                 cells_a, cells_b = groups[(task, demos, a)], groups[(task, demos, b)]
-                paired = _paired_scores(cells_a, cells_b)
+                paired = paired_scores(cells_a, cells_b)
                 if paired is None:
                     continue
                 common, xa, xb = paired
@@ -726,7 +643,5 @@ def write_report(
             writer.writeheader()
             writer.writerows(rows)
     if figures is not None:
-        from lerobot_caat.bench.plots import write_plots
-
         write_plots(cells, groups, Path(figures), ablation_plot)
     return md
