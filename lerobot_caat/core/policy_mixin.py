@@ -478,8 +478,9 @@ class CAATPolicyMixin:
                 tokens.contact_logits, labels.to(tokens.contact_logits.device), self.config.contact_threshold
             )
             rate = self._detector_on_contact.update(on_contact.cpu())
-            if rate is not None:
-                metrics["contact_rate_labelled_contact"] = rate
+            # Logged on every labelled step (NaN until a labelled-contact frame was seen): LeRobot reduces its
+            # meters across ranks by position, so every rank must log the same keys.
+            metrics["contact_rate_labelled_contact"] = float("nan") if rate is None else rate
         loss, accuracy = contact_loss_and_accuracy(
             tokens.contact_logits,
             labels.to(tokens.contact_logits.device),
