@@ -19,6 +19,9 @@
 - ``SIGINT_IN_EPISODE=<n>``: ``lerobot-record`` sends itself SIGINT (a user's Ctrl-C) once it has saved n
   episodes and added 5 frames to the next: an interruption mid-episode whatever the machine's load (a signal
   from outside, timed by polling the log, can miss a short episode).
+- ``ACT_CALLS_LOG=<file>``: each ``CAATACTPolicy.select_action`` (one per control step) and each
+  ``predict_action_chunk`` (one per planned chunk) appends its name and the policy's ``n_action_steps`` and
+  ``temporal_ensemble_coeff`` to ``<file>``: what the policy a deployment CLI built actually does per step.
 
 Everything else is the real console script's ``main``.
 """
@@ -145,6 +148,28 @@ def _sigint_in_episode(n: int) -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+def _log_act_calls(log: Path) -> None:
+    from lerobot_caat.policies.caat_act.modeling_caat_act import CAATACTPolicy
+
+    def logged(name: str):
+        method = getattr(CAATACTPolicy, name)
+
+        def call(self, *args, **kwargs):
+            record = {
+                "call": name,
+                "n_action_steps": self.config.n_action_steps,
+                "temporal_ensemble_coeff": self.config.temporal_ensemble_coeff,
+            }
+            with log.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            return method(self, *args, **kwargs)
+
+        return call
+
+    for name in ("select_action", "predict_action_chunk"):
+        setattr(CAATACTPolicy, name, logged(name))
+
+
 def main() -> None:
     name, sys.argv = sys.argv[1], [sys.argv[1], *sys.argv[2:]]
     if cache := os.environ.get("FAKE_HUB_CACHE"):
@@ -155,6 +180,8 @@ def main() -> None:
         _sigkill_after_checkpoint(int(n))
     if n := os.environ.get("SIGINT_IN_EPISODE"):
         _sigint_in_episode(int(n))
+    if log := os.environ.get("ACT_CALLS_LOG"):
+        _log_act_calls(Path(log))
     (script,) = [e for e in entry_points(group="console_scripts") if e.name == name]
     script.load()()
 

@@ -271,6 +271,29 @@ def test_bench_cli_fills_the_grid_resumably_and_reports(tmp_path, capsys):
     config.write_text(json.dumps(scheduled))
     assert GridRunner(GridConfig.from_json(short_grid)).reusable_run(cell)["grid"] == "tiny"
 
+    # Evaluation overrides (`eval.policy_overrides`) load each checkpoint as `lerobot-eval --policy.path=...
+    # --policy.<key>=<value>` does: here ACT's temporal ensembling on this grid's own runs (training unchanged).
+    from harness.evaluate import load_policy
+
+    ensembled = {"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}
+    _, ensembled_grid = derived(
+        "tiny_ensembled", train_runs_from=["tiny"], eval={**short["eval"], "policy_overrides": ensembled}
+    )
+    assert dry_run(ensembled_grid).count("(evaluates grid tiny's training run)") == 2
+    bench([f"--config={ensembled_grid}", "--only", "caat_numerical"])
+    scored = json.loads((tmp_path / "results" / "tiny_ensembled" / "cells" / files[1].name).read_text())
+    assert (
+        scored["trained_by"]["grid"] == "tiny" and scored["config"]["eval"]["policy_overrides"] == ensembled
+    )
+    assert [e["seed"] for e in scored["checkpoints"]["4"]["episodes"]] == list(range(100_000, 100_004))
+    checkpoint = train / "000004" / "pretrained_model"
+    env_cfg = GridConfig.from_json(ensembled_grid).env_config("LiftBottle-v0", evaluation=True)
+    loaded = load_policy(checkpoint, env_cfg, overrides=ensembled)
+    assert loaded.policy.config.n_action_steps == 1 and loaded.policy.temporal_ensembler is not None
+    assert load_policy(checkpoint, env_cfg).policy.config.temporal_ensemble_coeff is None
+    with pytest.raises(NotImplementedError, match="`n_action_steps` must be 1"):  # the config's own check
+        load_policy(checkpoint, env_cfg, overrides={"temporal_ensemble_coeff": 0.01})
+
     # A longer grid of the same cells continues this grid's finished runs (`extend_runs_from`): their
     # checkpoints are copied into its own run, which resumes from the last one to its own steps.
     long, long_grid = derived("tiny_long", steps=6, extend_runs_from=["tiny"])

@@ -148,6 +148,10 @@ def test_every_paper_method_is_defined():
         ({"eval": {"seed_start": 5}}, "eval seeds overlap the demo collection's env seeds"),
         ({"eval": {"ablations": ["blurred"]}}, "unknown ablation 'blurred'"),
         ({"eval": {"n_episodes": 10, "ablation_episodes": 20}}, "ablation_episodes"),
+        (
+            {"eval": {"policy_overrides": {"n_action_step": 1}}},
+            r"grid.eval.policy_overrides: \['n_action_step'\] are not fields of the 'caat_act' policy config",
+        ),
         ({"env": {"tactile_size": 8}}, r"grid.env: unknown caat_tactile option\(s\) \['tactile_size'\]"),
         ({"policy_overrides": {"fusion": "concat"}}, r"policy_overrides sets \['fusion'\]"),
         ({"compare_to": ["t"]}, r"compare_to names this grid itself \('t'\)"),
@@ -165,6 +169,19 @@ def test_committed_grids_are_valid_and_named_after_their_file(grid, monkeypatch)
     cfg = GridConfig.from_json(ROOT / "benchmarks" / "grids" / grid)
     assert cfg.name == grid.removesuffix(".json")
     assert cfg.cells()
+
+
+def test_evaluation_overrides_change_the_signature_only_when_set(tmp_path):
+    plain = GridConfig.from_json(_grid(tmp_path))
+    assert "policy_overrides" not in plain.training_signature("LiftBottle-v0")["eval"]  # earlier cells' form
+    ensembled = GridConfig.from_json(
+        _grid(tmp_path, eval={"policy_overrides": {"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}})
+    )
+    assert ensembled.training_signature("LiftBottle-v0")["eval"]["policy_overrides"] == {
+        "n_action_steps": 1,
+        "temporal_ensemble_coeff": 0.01,
+    }
+    assert ensembled.signature_hash("LiftBottle-v0") != plain.signature_hash("LiftBottle-v0")
 
 
 def test_image_references_are_each_tasks_collected_no_contact_images(tmp_path):

@@ -323,6 +323,46 @@ def test_rollout_base_takes_one_reference_for_the_whole_run(checkpoints, tmp_pat
     assert capture["total_steps"] == 0 and capture["contact"] == [0.0, 0.0]
 
 
+@pytest.mark.parametrize("ensembled", [False, True])
+def test_rollout_takes_policy_overrides_temporal_ensembling_plans_every_step(
+    ensembled, checkpoints, tmp_path
+):
+    """``--policy.*`` next to ``--policy.path`` reach the policy lerobot-rollout builds: with ACT's temporal
+    ensembling (docs/deploy.md recommends it for force tasks) every control step plans a new chunk; as trained,
+    one chunk serves ``n_action_steps`` steps."""
+    calls, outcomes = tmp_path / "calls.jsonl", tmp_path / "outcomes.jsonl"
+    overrides = ["--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01"] if ensembled else []
+    with (tmp_path / "rollout.log").open("w") as out:
+        proc = subprocess.run(
+            [
+                sys.executable,
+                str(INSTRUMENTED_CLI),
+                "lerobot-rollout",
+                "--strategy.type=base",
+                "--duration=2",
+                *rollout_args(checkpoints["caat_act"], outcomes),
+                *overrides,
+            ],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, **CLI_ENV, "ACT_CALLS_LOG": str(calls)},
+            timeout=400,
+            check=False,
+        )
+    assert proc.returncode == 0, (tmp_path / "rollout.log").read_text()[-6000:]
+    records = [json.loads(line) for line in calls.read_text().splitlines()]
+    steps = sum(r["call"] == "select_action" for r in records)
+    chunks = sum(r["call"] == "predict_action_chunk" for r in records)
+    configs = {(r["n_action_steps"], r["temporal_ensemble_coeff"]) for r in records}
+    assert steps >= 10, records  # 2 s at 20 Hz, less start-up
+    if ensembled:
+        assert configs == {(1, 0.01)} and chunks == steps
+    else:
+        trained = json.loads((checkpoints["caat_act"] / "config.json").read_text())["n_action_steps"]
+        assert configs == {(trained, None)} and trained > 1
+        assert chunks == -(-steps // trained)  # one chunk per n_action_steps steps (the last one partly used)
+
+
 @pytest.mark.parametrize("backbone", ["caat_act", "caat_diffusion", "caat_pi0"])
 def test_rollout_episodic_records_and_each_episode_takes_its_own_reference(backbone, checkpoints, tmp_path):
     """episodic resets the policy per episode: each episode's reference is its own first observation, out of

@@ -8,6 +8,9 @@ touch sooner at inference only. Each setting runs on the same seeds with the har
 
     python benchmarks/force_regulation/replan.py --policy_path=<pretrained_model> --episodes=200 \
         --seed=20000 --n_action_steps 10 2 --output_dir=outputs/force_regulation/replan
+
+Several ``--policy_path`` values (a grid cell's ranked checkpoints) pool their episodes, as the grid's success
+does; the settings then pair up by (checkpoint, seed).
 """
 
 from __future__ import annotations
@@ -38,6 +41,10 @@ def pct(k: int, n: int) -> str:
     return f"{k}/{n} = {100 * k / max(n, 1):.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def episode_key(row: dict) -> tuple[int, int]:
+    return row.get("checkpoint", 0), row["seed"]
+
+
 def summary(rows: list[dict]) -> dict[str, str]:
     light = [r for r in rows if r["required_grip_force"] < LIGHT_FORCE_N]
     return {
@@ -50,8 +57,8 @@ def summary(rows: list[dict]) -> dict[str, str]:
 
 def paired(rows: list[dict], baseline: list[dict]) -> dict[str, str]:
     """Points of success, crushes and light-bottle crushes against ``baseline`` on the same seeds (95%)."""
-    mine = {r["seed"]: r for r in rows}
-    base = {r["seed"]: r for r in baseline}
+    mine = {episode_key(r): r for r in rows}
+    base = {episode_key(r): r for r in baseline}
     seeds = sorted(base)
     light = [s for s in seeds if base[s]["required_grip_force"] < LIGHT_FORCE_N]
     out = {}
@@ -67,7 +74,7 @@ def paired(rows: list[dict], baseline: list[dict]) -> dict[str, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy_path", required=True)
+    ap.add_argument("--policy_path", required=True, nargs="+", help="one or more pretrained_model folders")
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=20000)
     ap.add_argument("--n_action_steps", type=int, nargs="+", default=[10, 2])
@@ -75,12 +82,16 @@ def main() -> None:
         "--temporal_ensemble_coeff", type=float, default=None, help="also run ACT with temporal ensembling"
     )
     ap.add_argument("--task", default="LiftBottle-v0")
+    ap.add_argument(
+        "--tactile_format", default=None, help="the env's --env.tactile_format (default: the env's)"
+    )
     ap.add_argument("--batch_size", type=int, default=1)
     ap.add_argument("--output_dir", required=True)
     args = ap.parse_args()
     out = Path(args.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    env_cfg = CaatTactileEnvConfig(task=args.task)
+    env_overrides = {} if args.tactile_format is None else {"tactile_format": args.tactile_format}
+    env_cfg = CaatTactileEnvConfig(task=args.task, **env_overrides)
     seeds = list(range(args.seed, args.seed + args.episodes))
     settings = [(f"n_action_steps={n}", {"n_action_steps": n}) for n in args.n_action_steps]
     if args.temporal_ensemble_coeff is not None:
@@ -91,8 +102,8 @@ def main() -> None:
     table, differences, baseline = {}, {}, None
     for name, overrides in settings:
 
-        def run(name: str = name, overrides: dict = overrides) -> list[dict]:
-            loaded = load_policy(args.policy_path, env_cfg)
+        def run(checkpoint: str, index: int, name: str = name, overrides: dict = overrides) -> list[dict]:
+            loaded = load_policy(checkpoint, env_cfg)
             for key, value in overrides.items():
                 setattr(loaded.policy.config, key, value)
             if "temporal_ensemble_coeff" in overrides:
@@ -104,28 +115,37 @@ def main() -> None:
             loaded.policy.reset()
             with tqdm(total=len(seeds), desc=name, unit="episode") as bar:
                 results, seconds = evaluate(loaded, env_cfg, seeds, args.batch_size, progress=bar)
-            print(f"{name}: {len(results)} episodes in {seconds:.0f} s")
+            print(f"{name} ({checkpoint}): {len(results)} episodes in {seconds:.0f} s")
             return [
                 {
                     "seed": r.seed,
                     "success": r.success,
                     "failure": r.failure,
                     "required_grip_force": r.metrics.get("required_grip_force", float("nan")),
+                    **({"checkpoint": index} if len(args.policy_path) > 1 else {}),
                 }
                 for r in results
             ]
 
-        path = out / f"{name.replace(' ', '_').replace('=', '')}.jsonl"
-        rows = episode_rows_once(path, seeds, run)
+        stem = name.replace(" ", "_").replace("=", "")
+        rows = []
+        for index, checkpoint in enumerate(args.policy_path):
+            suffix = f"__checkpoint{index}" if len(args.policy_path) > 1 else ""
+            path = out / f"{stem}{suffix}.jsonl"
+            rows += episode_rows_once(path, seeds, lambda c=checkpoint, i=index: run(c, i))
         table[name] = summary(rows)
         if baseline is None:
             baseline = (name, rows)
         else:
             differences[name] = paired(rows, baseline[1])
     header = ["setting", *next(iter(table.values()))]
+    named = ", ".join(f"`{p}`" for p in args.policy_path)
+    checkpoints = (
+        f"checkpoint {named}" if len(args.policy_path) == 1 else f"checkpoints {named}, episodes pooled"
+    )
     lines = [
-        f"Measured {time.strftime('%Y-%m-%d')} on {cpu_label()}, {os.cpu_count()} cores, torch {torch.__version__}; checkpoint "
-        f"`{args.policy_path}`; {args.task}, seeds {seeds[0]}-{seeds[-1]} for every setting; 95% Wilson intervals.",
+        f"Measured {time.strftime('%Y-%m-%d')} on {cpu_label()}, {os.cpu_count()} cores, torch {torch.__version__}; "
+        f"{checkpoints}; {args.task}, seeds {seeds[0]}-{seeds[-1]} for every setting; 95% Wilson intervals.",
         "",
         "| " + " | ".join(header) + " |",
         "| " + " | ".join("---" for _ in header) + " |",

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from lerobot_caat.cli_args import cli_value
 from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
 from lerobot_caat.envs.constants import TACTILE_OBS_GROUP
 
@@ -138,15 +139,23 @@ class LoadedPolicy:
     env_postprocessor: Any
 
 
-def load_policy(checkpoint: str | Path, env_cfg: CaatTactileEnvConfig, device: str = "cpu") -> LoadedPolicy:
-    """Policy and processors from a ``pretrained_model`` folder, built as ``lerobot-eval`` builds them."""
+def load_policy(
+    checkpoint: str | Path,
+    env_cfg: CaatTactileEnvConfig,
+    device: str = "cpu",
+    overrides: Mapping[str, object] | None = None,
+) -> LoadedPolicy:
+    """Policy and processors from a ``pretrained_model`` folder, built as ``lerobot-eval`` builds them;
+    ``overrides`` are ``--policy.*`` settings parsed into the saved config as ``lerobot-eval`` parses them (so
+    the config's own checks run, e.g. temporal ensembling needs ``n_action_steps`` 1)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     import lerobot_caat  # noqa: F401  (registers the policy types and the processor step)
 
-    cfg = PreTrainedConfig.from_pretrained(str(checkpoint))
+    flags = [f"--{key}={cli_value(value)}" for key, value in (overrides or {}).items()]
+    cfg = PreTrainedConfig.from_pretrained(str(checkpoint), cli_overrides=flags)
     cfg.pretrained_path = Path(checkpoint)
     cfg.device = device
     policy = make_policy(cfg=cfg, env_cfg=env_cfg)

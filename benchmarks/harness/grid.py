@@ -66,6 +66,11 @@ class EvalSpec:
     ablation_episodes: int = 100  # first episodes of the same seeds, on the last checkpoint
     donor_seed_offset: int = 500_000  # shuffled ablation: touch from the expert at seed + offset
     episode_length: int | None = None  # None: the env's (grid.env or the task's default)
+    # --policy.* set on each checkpoint's config when it is loaded for evaluation, as `lerobot-eval
+    # --policy.path=<ckpt> --policy.<key>=<value>` sets them: inference settings such as ACT's temporal
+    # ensembling ({"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}). Training is unchanged, so a grid that
+    # only adds these can evaluate another grid's runs (`train_runs_from`).
+    policy_overrides: dict[str, object] = field(default_factory=dict)
 
     def seeds(self, n: int | None = None) -> list[int]:
         return list(range(self.seed_start, self.seed_start + (n or self.n_episodes)))
@@ -157,6 +162,7 @@ class GridConfig:
                 raise ValueError(f"grid.eval.ablations: unknown ablation {ab!r}; valid: {list(ABLATIONS)}.")
         if not 1 <= self.eval.ablation_episodes <= self.eval.n_episodes:
             raise ValueError("grid.eval.ablation_episodes must be in [1, eval.n_episodes].")
+        self._check_eval_overrides()
         for task in self.task_steps:
             if task not in self.tasks:
                 raise ValueError(f"grid.task_steps: {task!r} is not one of grid.tasks {self.tasks}.")
@@ -203,6 +209,24 @@ class GridConfig:
                     f"({demo_seeds.start}..{demo_seeds.stop - 1}) at {sorted(overlap)[:5]}...; move "
                     "eval.seed_start so that evaluation never sees a training episode."
                 )
+
+    def _check_eval_overrides(self) -> None:
+        """Evaluation overrides must be fields of the preset's policy type (a typo would otherwise be found
+        only after training, when the first checkpoint is loaded)."""
+        if not self.eval.policy_overrides:
+            return
+        from lerobot.configs.policies import PreTrainedConfig
+
+        import lerobot_caat  # noqa: F401  (registers the policy types)
+
+        policy_type = json.loads(Path(self.policy_config).read_text()).get("policy", {}).get("type")
+        fields = set(PreTrainedConfig.get_choice_class(policy_type).__dataclass_fields__)
+        unknown = sorted(set(self.eval.policy_overrides) - fields)
+        if unknown:
+            raise ValueError(
+                f"grid.eval.policy_overrides: {unknown} are not fields of the {policy_type!r} policy config "
+                f"({self.policy_config}); e.g. n_action_steps, temporal_ensemble_coeff."
+            )
 
     def _check_references(self) -> None:
         """A task that starts in contact has a touched first frame: the default first-frame reference would
@@ -257,8 +281,15 @@ class GridConfig:
             "save_freq": self.save_freq,
             "rank_checkpoints": self.rank_checkpoints,
             "collect": asdict(self.collect),
-            "eval": asdict(self.eval),
+            "eval": self._eval_signature(),
         }
+
+    def _eval_signature(self) -> dict:
+        # Without evaluation overrides the signature is the one earlier grids' cells recorded.
+        spec = asdict(self.eval)
+        if not spec["policy_overrides"]:
+            del spec["policy_overrides"]
+        return spec
 
     def signature_hash(self, task: str) -> str:
         text = json.dumps(self.training_signature(task), sort_keys=True)

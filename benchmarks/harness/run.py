@@ -468,7 +468,7 @@ class GridRunner:
         try:
             for step in to_eval:
                 path = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
-                loaded = load_policy(path, env_cfg)
+                loaded = load_policy(path, env_cfg, overrides=e.policy_overrides)
                 episodes, secs = evaluate(loaded, env_cfg, e.seeds(), e.batch_size, progress=bar)
                 checkpoints[str(step)] = {"episodes": [asdict(x) for x in episodes], "seconds": secs}
             for ab in ablations:
@@ -517,7 +517,11 @@ class GridRunner:
             for step in missing:
                 ckpt = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
                 episodes, secs = evaluate(
-                    load_policy(ckpt, env_cfg), env_cfg, e.seeds(), e.batch_size, progress=bar
+                    load_policy(ckpt, env_cfg, overrides=e.policy_overrides),
+                    env_cfg,
+                    e.seeds(),
+                    e.batch_size,
+                    progress=bar,
                 )
                 data["checkpoints"][str(step)] = {
                     "episodes": [asdict(x) for x in episodes],
