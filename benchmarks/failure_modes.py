@@ -44,6 +44,7 @@ DEFAULT_GRIDS = (
     "cpu_lift_ema_seeds15",
     "taxels_window1",
     "taxels_window10",
+    "taxels_ensembled",
 )
 SUCCESS, TIMEOUT = "success", "timeout"
 # Plot colours of the outcomes (others get the next free colour of the cycle).
