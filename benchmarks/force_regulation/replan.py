@@ -103,15 +103,7 @@ def main() -> None:
     for name, overrides in settings:
 
         def run(checkpoint: str, index: int, name: str = name, overrides: dict = overrides) -> list[dict]:
-            loaded = load_policy(checkpoint, env_cfg)
-            for key, value in overrides.items():
-                setattr(loaded.policy.config, key, value)
-            if "temporal_ensemble_coeff" in overrides:
-                from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
-
-                loaded.policy.temporal_ensembler = ACTTemporalEnsembler(
-                    overrides["temporal_ensemble_coeff"], loaded.policy.config.chunk_size
-                )
+            loaded = load_policy(checkpoint, env_cfg, overrides=overrides)  # as lerobot-eval --policy.*
             loaded.policy.reset()
             with tqdm(total=len(seeds), desc=name, unit="episode") as bar:
                 results, seconds = evaluate(loaded, env_cfg, seeds, args.batch_size, progress=bar)
