@@ -16,7 +16,7 @@ The hidden variable is what each task randomises per episode and a camera cannot
 Rates carry 95% Wilson intervals (pooled episodes treated as independent draws, as in the benchmark report).
 
     python benchmarks/failure_modes.py --grids cpu_main cpu_lift_variants cpu_lift_ema cpu_lift_ema_seeds15 \
-        taxels_window1 taxels_window10
+        taxels_window1 taxels_window10 taxels_ensembled
 """
 
 from __future__ import annotations

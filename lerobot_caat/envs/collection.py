@@ -209,9 +209,8 @@ def dataset_features(env_cfg: CaatTactileEnvConfig, video: bool) -> dict[str, di
     else:
         grid = taxel_grid(env_cfg.tactile_height, env_cfg.tactile_width)
         taxels, wrench = {"shape": (3, *grid), "names": TAXEL_AXES}, {"shape": (6,), "names": WRENCH_NAMES}
-        if window := window_axis(
-            env_cfg.tactile_window
-        ):  # axis names for the multi-dim window (as TAXEL_AXES are)
+        # axis names for the multi-dim window (as TAXEL_AXES are)
+        if window := window_axis(env_cfg.tactile_window):
             taxels = {"shape": (*window, *taxels["shape"]), "names": ["samples", *TAXEL_AXES]}
             wrench = {"shape": (*window, 6), "names": ["samples", "wrench"]}
         for s in TACTILE_SENSORS:
