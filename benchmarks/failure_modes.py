@@ -16,7 +16,8 @@ The hidden variable is what each task randomises per episode and a camera cannot
 Rates carry 95% Wilson intervals (pooled episodes treated as independent draws, as in the benchmark report).
 
     python benchmarks/failure_modes.py --grids cpu_main cpu_lift_variants cpu_lift_ema cpu_lift_ema_seeds15 \
-        taxels_window1 taxels_window10 taxels_ensembled
+        taxels_window1 taxels_window10 taxels_ensembled taxels_replan taxels_tasks taxels_tasks_ensembled \
+        taxels_tasks_replan
 """
 
 from __future__ import annotations
@@ -45,6 +46,10 @@ DEFAULT_GRIDS = (
     "taxels_window1",
     "taxels_window10",
     "taxels_ensembled",
+    "taxels_replan",
+    "taxels_tasks",
+    "taxels_tasks_ensembled",
+    "taxels_tasks_replan",
 )
 SUCCESS, TIMEOUT = "success", "timeout"
 # Plot colours of the outcomes (others get the next free colour of the cycle).

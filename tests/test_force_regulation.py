@@ -107,3 +107,23 @@ def test_one_real_demo(tmp_path):
     np.testing.assert_array_equal(again.steps["action"], s["action"])
     rows = analysis.signal_rows(again)
     assert rows["marker_shift_px"][0] > 0 and 0 < rows["rgb_keep_ratio"][0] <= 1
+
+
+def test_insert_offset_probe_reads_the_offset_from_the_first_touch_frame_of_real_resets():
+    import insert_offset_probe
+
+    rows = {
+        r["input"]: r for r in insert_offset_probe.probe_rows(episodes=40, seed=300000, train_fraction=0.7)
+    }
+    assert set(rows) == {"touch, rgb", "touch, taxels", "camera"}
+    # The pads' contact patch moves with the tube: both tactile forms give the offset to a fraction of a mm.
+    for form in ("touch, rgb", "touch, taxels"):
+        assert rows[form]["r2"] > 0.95 and rows[form]["rmse_mm"] < 1.0
+    assert rows["camera"]["offset_sd_mm"] == rows["touch, rgb"]["offset_sd_mm"] > 3.0  # the same episodes
+
+
+def test_insert_offset_probe_refuses_a_split_without_test_episodes():
+    import insert_offset_probe
+
+    with pytest.raises(ValueError, match="--train_fraction=0.99 of --episodes=40"):
+        insert_offset_probe.probe_rows(episodes=40, seed=300000, train_fraction=0.99)
