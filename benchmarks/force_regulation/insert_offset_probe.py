@@ -35,12 +35,10 @@ FORMS = ("rgb", "taxels")
 def first_frames(tactile_format: str, seeds: range) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per input ("touch", "camera"): (episodes, features) of each reset's first observation, flattened; and
     each episode's signed in-hand offset in mm."""
+    from lerobot_caat.envs.collection import _make_env
     from lerobot_caat.envs.configuration_caat_tactile import CaatTactileEnvConfig
-    from lerobot_caat.envs.tactile_env import CaatTactileEnv
 
-    kw = dict(CaatTactileEnvConfig(task=TASK, tactile_format=tactile_format).gym_kwargs)
-    kw.pop("max_episode_steps")
-    env = CaatTactileEnv(task=TASK, **kw)
+    env = _make_env(CaatTactileEnvConfig(task=TASK, tactile_format=tactile_format))
     touch, camera, offsets = [], [], []
     for seed in tqdm(seeds, desc=f"{tactile_format} resets", leave=False):
         obs, _ = env.reset(seed=seed)
